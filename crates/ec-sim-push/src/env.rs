@@ -1,0 +1,490 @@
+//! One PushCube / PushT environment: rapier3d physics, the end-effector controller, goal
+//! procedure, ground-truth observations and metrics.
+//!
+//! # Control (push-envs-spec §4)
+//! An action `a ∈ [−1, 1]³` sets the end-effector target `clamp(ee + 0.125·a, limits)`. The
+//! original tracks it with an operational-space controller (kp = 150, critically damped); here
+//! the closed gripper (hand + two fingers) is a kinematic body that follows the exact
+//! critically damped response `ë = −ω²e − 2ωė`, ω = √150, integrated in closed form every
+//! physics step (38 steps of 1/120 s per action). The orientation is held at the reset pose.
+//! The arm's joint angles come from inverse kinematics of the tracked grip-site pose, so every
+//! link pose is available for rendering. Deviation: only the hand and fingers collide with
+//! objects, and the hand is infinitely strong (the original's torques are limited).
+//!
+//! # Episode protocol (§8)
+//! `reset(seed)` draws colours (random-colour mode), samples a goal layout, settles it, pulls
+//! the arm back with two steps of action (−1, 0, 0) and records the goal; then it samples the
+//! initial layout with the arm at its default pose. Rapier's world is rebuilt for each layout,
+//! so an episode depends on its seed only (bitwise).
+
+use crate::config::{PushEnvConfig, Task};
+use crate::geometry::*;
+use crate::panda::{self, PandaFrames, PandaKinematics};
+use ec_data::env::EnvError;
+use ec_data::metrics::{EpisodeMetrics, angle_distance};
+use glam::{DQuat, DVec3};
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use rapier3d::math::{Pose, Rot3 as Quat, Vec3};
+use rapier3d::prelude::*;
+use serde::{Deserialize, Serialize};
+
+/// The pose of one object: position (metres) and yaw (radians, in (−π, π]).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct ObjectPose {
+    pub pos: [f64; 3],
+    pub yaw: f64,
+    /// Full orientation (x, y, z, w); objects can tip over, yaw alone does not say everything.
+    pub quat: [f64; 4],
+}
+
+/// What the renderer needs to draw the goal image: object poses (hidden objects are `None`),
+/// and the arm's joints after it was pulled back.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct GoalSnapshot {
+    pub objects: Vec<Option<ObjectPose>>,
+    pub ee_pos: [f64; 3],
+    pub arm_q: [f64; 7],
+}
+
+/// A PushCube / PushT environment.
+pub struct PushEnv {
+    cfg: PushEnvConfig,
+    kin: PandaKinematics,
+    /// Grip-site orientation at the default joint pose: held for the whole episode.
+    ee_rot: DQuat,
+    ee_default: DVec3,
+    world: PhysicsWorld,
+    hand: RigidBodyHandle,
+    objects: Vec<RigidBodyHandle>,
+    ee_pos: DVec3,
+    ee_vel: DVec3,
+    ee_target: DVec3,
+    arm_q: [f64; 7],
+    /// Palette index of every object.
+    colors: Vec<usize>,
+    goal: GoalSnapshot,
+    seed: u64,
+    steps: usize,
+}
+
+fn pose_f32(p: DVec3, r: DQuat) -> Pose {
+    Pose::from_parts(p.as_vec3(), Quat::from_xyzw(r.x as f32, r.y as f32, r.z as f32, r.w as f32))
+}
+
+impl PushEnv {
+    /// Builds an environment; call [`PushEnv::reset`] before stepping.
+    pub fn new(cfg: PushEnvConfig) -> Result<Self, EnvError> {
+        cfg.validate()?;
+        let kin = PandaKinematics::new(panda::BASE_POSITION);
+        let (ee_default, ee_rot) = kin.grip_site(&panda::DEFAULT_Q);
+        let n = cfg.num_objects;
+        let mut env = Self {
+            kin,
+            ee_rot,
+            ee_default,
+            world: PhysicsWorld::default(),
+            hand: RigidBodyHandle::invalid(),
+            objects: Vec::new(),
+            ee_pos: ee_default,
+            ee_vel: DVec3::ZERO,
+            ee_target: ee_default,
+            arm_q: panda::DEFAULT_Q,
+            colors: (0..n).map(|j| j % cfg.num_colors).collect(),
+            goal: GoalSnapshot { objects: vec![None; n], ee_pos: ee_default.to_array(), arm_q: panda::DEFAULT_Q },
+            seed: 0,
+            steps: 0,
+            cfg,
+        };
+        env.reset(0)?;
+        Ok(env)
+    }
+
+    pub fn config(&self) -> &PushEnvConfig {
+        &self.cfg
+    }
+
+    /// The seed of the current episode.
+    pub fn seed(&self) -> u64 {
+        self.seed
+    }
+
+    /// Steps taken since the last reset.
+    pub fn steps(&self) -> usize {
+        self.steps
+    }
+
+    /// Palette index of every object (see [`crate::geometry::PALETTE`]).
+    pub fn colors(&self) -> &[usize] {
+        &self.colors
+    }
+
+    /// The goal of the current episode.
+    pub fn goal(&self) -> &GoalSnapshot {
+        &self.goal
+    }
+
+    /// Grip-site (end-effector) position, metres.
+    pub fn ee_pos(&self) -> DVec3 {
+        self.ee_pos
+    }
+
+    /// The current end-effector target (after clamping), metres.
+    pub fn ee_target(&self) -> DVec3 {
+        self.ee_target
+    }
+
+    /// Half extents (metres, world x and y) of the xy footprint of the fingers, the part of the
+    /// hand that sweeps through objects; the orientation is held, so it is fixed.
+    pub fn pusher_footprint(&self) -> [f64; 2] {
+        let grip_from_hand =
+            glam::DAffine3::from_translation(DVec3::new(0.0, 0.0, -panda::GRIP_SITE_OFFSET));
+        let rot = glam::DAffine3::from_quat(self.ee_rot);
+        let mut half = [0.0f64; 2];
+        for b in panda::hand_boxes() {
+            let m = rot * grip_from_hand * b.local;
+            let mut lo = DVec3::splat(f64::INFINITY);
+            let mut hi = DVec3::splat(f64::NEG_INFINITY);
+            for i in 0..8 {
+                let s = DVec3::new(
+                    if i & 1 == 0 { -1.0 } else { 1.0 },
+                    if i & 2 == 0 { -1.0 } else { 1.0 },
+                    if i & 4 == 0 { -1.0 } else { 1.0 },
+                );
+                let p = m.transform_point3(s * b.half_extents);
+                lo = lo.min(p);
+                hi = hi.max(p);
+            }
+            // Only boxes reaching down to object height (top of a cube) can touch objects.
+            if lo.z < (OBJECT_SPAWN_Z + CUBE_SIZE / 2.0) as f64 - EE_LIMITS_LO[2] {
+                half[0] = half[0].max(lo.x.abs()).max(hi.x.abs());
+                half[1] = half[1].max(lo.y.abs()).max(hi.y.abs());
+            }
+        }
+        half
+    }
+
+    /// Joint angles of the arm (from inverse kinematics of the tracked grip site).
+    pub fn arm_q(&self) -> [f64; 7] {
+        self.arm_q
+    }
+
+    /// World poses of every arm link, the hand and the grip site.
+    pub fn arm_frames(&self) -> PandaFrames {
+        self.kin.forward(&self.arm_q)
+    }
+
+    /// Current pose of every object.
+    pub fn object_poses(&self) -> Vec<ObjectPose> {
+        self.objects.iter().map(|&h| object_pose(&self.world.bodies[h])).collect()
+    }
+
+    /// Goal pose of object `j` (PushT objects share the goal of their colour: goals are tiled
+    /// cyclically over `num_goal_objects`).
+    pub fn goal_pose(&self, j: usize) -> ObjectPose {
+        let g = j % self.cfg.num_goal_objects();
+        // Goal objects are always placed; the `expect` documents the invariant.
+        self.goal.objects[g].expect("goal objects 0..num_goal_objects are always placed")
+    }
+
+    /// Resets to a new episode drawn from `seed`: goal first, then the initial state.
+    pub fn reset(&mut self, seed: u64) -> Result<(), EnvError> {
+        self.seed = seed;
+        let mut rng = ChaCha8Rng::seed_from_u64(seed);
+        if self.cfg.rand_color {
+            let mut pool: Vec<usize> = (0..RAND_COLOR_POOL).collect();
+            for i in 0..self.cfg.num_objects {
+                let k = rng.random_range(i..pool.len());
+                pool.swap(i, k);
+            }
+            self.colors = pool[..self.cfg.num_objects].to_vec();
+        }
+        // Goal: place the goal objects, settle for one sim step, pull the arm back twice.
+        let goal_layout = self.sample_layout(&mut rng)?;
+        let placed = self.cfg.num_goal_objects();
+        self.build_world(&goal_layout, placed);
+        for _ in 0..2 {
+            self.step(&[-1.0, 0.0, 0.0])?;
+        }
+        let poses = self.object_poses();
+        self.goal = GoalSnapshot {
+            objects: (0..self.cfg.num_objects).map(|j| (j < placed).then(|| poses[j])).collect(),
+            ee_pos: self.ee_pos.to_array(),
+            arm_q: self.arm_q,
+        };
+        // Initial state.
+        let init_layout = self.sample_layout(&mut rng)?;
+        self.build_world(&init_layout, self.cfg.num_objects);
+        self.steps = 0;
+        Ok(())
+    }
+
+    /// Rejection-samples object xy (and yaw for T-blocks) as `_reset_init_cube_states`: object k
+    /// keeps a minimum distance from the default EE and from objects 0..k.
+    fn sample_layout(&self, rng: &mut ChaCha8Rng) -> Result<Vec<(f64, f64, f64)>, EnvError> {
+        let min_d = match self.cfg.task {
+            Task::PushCube => CUBE_MIN_SEPARATION,
+            Task::PushT => T_MIN_SEPARATION,
+        };
+        let ee = (self.ee_default.x, self.ee_default.y);
+        let mut out: Vec<(f64, f64, f64)> = Vec::with_capacity(self.cfg.num_objects);
+        for k in 0..self.cfg.num_objects {
+            let mut found = None;
+            for _ in 0..SAMPLE_ROUNDS {
+                let x = rng.random_range(SAMPLE_X[0]..SAMPLE_X[1]);
+                let y = rng.random_range(SAMPLE_Y[0]..SAMPLE_Y[1]);
+                let far = |(px, py): (f64, f64)| (x - px).hypot(y - py) >= min_d;
+                if far(ee) && out.iter().all(|&(px, py, _)| far((px, py))) {
+                    found = Some((x, y));
+                    break;
+                }
+            }
+            let Some((x, y)) = found else {
+                return Err(EnvError::Config(format!(
+                    "could not place object {k} of {} at ≥ {min_d:.4} m from the others in {SAMPLE_ROUNDS} tries: too many objects for the workspace",
+                    self.cfg.num_objects
+                )));
+            };
+            let yaw = match self.cfg.task {
+                Task::PushCube => 0.0,
+                Task::PushT => std::f64::consts::PI * (2.0 * rng.random::<f64>() - 1.0),
+            };
+            out.push((x, y, yaw));
+        }
+        Ok(out)
+    }
+
+    /// Rebuilds the physics world with objects 0..`placed` at `layout`; the others are disabled
+    /// (hidden from the goal). The arm returns to its default pose at rest.
+    fn build_world(&mut self, layout: &[(f64, f64, f64)], placed: usize) {
+        let p = &self.cfg.physics;
+        let mut w = PhysicsWorld::default();
+        w.gravity = Vec3::new(0.0, 0.0, p.gravity);
+        w.integration_parameters.dt = p.dt;
+        w.integration_parameters.num_solver_iterations = p.solver_iterations;
+        let fixed_box = |half: [f32; 3], center: [f32; 3]| {
+            ColliderBuilder::cuboid(half[0], half[1], half[2])
+                .translation(Vec3::from_array(center))
+                .friction(p.object_friction)
+                .restitution(0.0)
+        };
+        w.insert_collider(fixed_box([2.0, 2.0, 0.05], [0.0, 0.0, -0.05]), None);
+        w.insert_collider(fixed_box(TABLE_HALF_EXTENTS, TABLE_CENTER), None);
+        w.insert_collider(fixed_box(STAND_HALF_EXTENTS, STAND_CENTER), None);
+
+        self.objects.clear();
+        for (j, &(x, y, yaw)) in layout.iter().enumerate() {
+            let body = RigidBodyBuilder::dynamic()
+                .translation(Vec3::new(x as f32, y as f32, OBJECT_SPAWN_Z))
+                .rotation(Vec3::new(0.0, 0.0, yaw as f32))
+                .can_sleep(false)
+                .enabled(j < placed);
+            let h = w.insert_body(body);
+            let collider = |half: [f32; 3], center: [f32; 3]| {
+                ColliderBuilder::cuboid(half[0], half[1], half[2])
+                    .translation(Vec3::from_array(center))
+                    .density(OBJECT_DENSITY)
+                    .friction(p.object_friction)
+                    .restitution(0.0)
+            };
+            match self.cfg.task {
+                Task::PushCube => {
+                    let half = CUBE_SIZE / 2.0;
+                    w.insert_collider(collider([half; 3], [0.0; 3]), Some(h));
+                }
+                Task::PushT => {
+                    for (c, half) in T_BOXES {
+                        w.insert_collider(collider(half, c), Some(h));
+                    }
+                }
+            }
+            self.objects.push(h);
+        }
+
+        self.arm_q = panda::DEFAULT_Q;
+        self.ee_pos = self.ee_default;
+        self.ee_vel = DVec3::ZERO;
+        self.ee_target = self.ee_default;
+        let hand = w.insert_body(
+            RigidBodyBuilder::kinematic_position_based()
+                .pose(pose_f32(self.ee_pos, self.ee_rot))
+                .can_sleep(false),
+        );
+        // Hand and finger boxes are given in the hand frame; the body frame is the grip site.
+        let grip_from_hand =
+            glam::DAffine3::from_translation(DVec3::new(0.0, 0.0, -panda::GRIP_SITE_OFFSET));
+        for b in panda::hand_boxes() {
+            let local = grip_from_hand * b.local;
+            let (_, r, t) = local.to_scale_rotation_translation();
+            let e = b.half_extents.as_vec3();
+            w.insert_collider(
+                ColliderBuilder::cuboid(e.x, e.y, e.z)
+                    .position(pose_f32(t, r))
+                    .friction(p.finger_friction)
+                    .restitution(0.0),
+                Some(hand),
+            );
+        }
+        self.hand = hand;
+        self.world = w;
+        for _ in 0..p.steps_on_reset {
+            self.physics_step();
+        }
+    }
+
+    /// Advances the controller and the world by one physics step.
+    fn physics_step(&mut self) {
+        let dt = self.cfg.physics.dt as f64;
+        let w = self.cfg.control.omega;
+        // Exact solution of the critically damped error dynamics over dt.
+        let e0 = self.ee_pos - self.ee_target;
+        let v0 = self.ee_vel;
+        let k = (-w * dt).exp();
+        let c = v0 + w * e0;
+        self.ee_pos = self.ee_target + (e0 + c * dt) * k;
+        self.ee_vel = (v0 - w * c * dt) * k;
+        let pose = pose_f32(self.ee_pos, self.ee_rot);
+        self.world.bodies[self.hand].set_next_kinematic_position(pose);
+        self.world.step();
+    }
+
+    /// Applies one action: `a ∈ [−1, 1]³` (values outside are clipped, as the original's
+    /// `clipActions`). Non-finite values and a wrong dimension are errors.
+    pub fn step(&mut self, action: &[f32]) -> Result<(), EnvError> {
+        let a = check_action(action)?;
+        let s = self.cfg.control.action_scale;
+        let lo = DVec3::from_array(EE_LIMITS_LO);
+        let hi = DVec3::from_array(EE_LIMITS_HI);
+        let delta = DVec3::new(a[0] as f64, a[1] as f64, a[2] as f64).clamp(DVec3::splat(-1.0), DVec3::ONE) * s;
+        self.ee_target = (self.ee_pos + delta).clamp(lo, hi);
+        for _ in 0..self.cfg.physics.steps_per_action {
+            self.physics_step();
+        }
+        let ik = self.kin.solve_ik_weighted(&self.arm_q, self.ee_pos, self.ee_rot, &panda::IkOptions::default(), 0.1);
+        self.arm_q = ik.q;
+        self.steps += 1;
+        Ok(())
+    }
+
+    /// Ground-truth entity matrix `[N+1, F]` row-major: the EE then the objects, each
+    /// `[x, y, (yaw,) one_hot(N+1)]`.
+    pub fn entity_state(&self) -> Vec<f32> {
+        let poses = self.object_poses();
+        self.entities(self.ee_pos.to_array(), poses.iter().map(|p| Some(*p)))
+    }
+
+    /// Goal entity matrix, same layout; object j carries the goal of its colour (tiled).
+    pub fn goal_entity_state(&self) -> Vec<f32> {
+        let goals: Vec<ObjectPose> = (0..self.cfg.num_objects).map(|j| self.goal_pose(j)).collect();
+        self.entities(self.goal.ee_pos, goals.into_iter().map(Some))
+    }
+
+    fn entities(&self, ee: [f64; 3], objects: impl Iterator<Item = Option<ObjectPose>>) -> Vec<f32> {
+        let n = self.cfg.num_objects;
+        let f = self.cfg.entity_features();
+        let with_yaw = self.cfg.task == Task::PushT;
+        let mut out = vec![0f32; (n + 1) * f];
+        let mut write = |row: usize, x: f64, y: f64, yaw: f64| {
+            let r = &mut out[row * f..(row + 1) * f];
+            r[0] = x as f32;
+            r[1] = y as f32;
+            let off = if with_yaw {
+                r[2] = yaw as f32;
+                3
+            } else {
+                2
+            };
+            r[off + row] = 1.0;
+        };
+        let (_, ee_yaw) = yaw_of(self.ee_rot);
+        write(0, ee[0], ee[1], ee_yaw);
+        for (j, p) in objects.enumerate() {
+            if let Some(p) = p {
+                write(j + 1, p.pos[0], p.pos[1], p.yaw);
+            }
+        }
+        out
+    }
+
+    /// The paper's metrics for the current state (final-step metrics when called at the end).
+    pub fn metrics(&self) -> EpisodeMetrics {
+        let poses = self.object_poses();
+        let n = poses.len();
+        match self.cfg.task {
+            Task::PushCube => {
+                let d: Vec<f64> = poses
+                    .iter()
+                    .enumerate()
+                    .map(|(j, p)| {
+                        let g = self.goal_pose(j);
+                        (p.pos[0] - g.pos[0]).hypot(p.pos[1] - g.pos[1])
+                    })
+                    .collect();
+                cube_metrics(&d)
+            }
+            Task::PushT => {
+                let d: Vec<f64> =
+                    (0..n).map(|j| angle_distance(poses[j].yaw, self.goal_pose(j).yaw)).collect();
+                t_metrics(&d)
+            }
+        }
+    }
+}
+
+/// Cube metrics from per-object xy distances (metres).
+pub fn cube_metrics(dists: &[f64]) -> EpisodeMetrics {
+    let n = dists.len() as f64;
+    let ok = dists.iter().filter(|&&d| d < CUBE_SUCCESS_DIST).count();
+    EpisodeMetrics {
+        success: ok == dists.len(),
+        success_frac: ok as f64 / n,
+        max_obj_dist: Some(dists.iter().cloned().fold(0.0, f64::max)),
+        avg_obj_dist: Some(dists.iter().sum::<f64>() / n),
+        avg_ori_dist: None,
+        tasks_completed: None,
+    }
+}
+
+/// T-block metrics from per-object orientation distances (radians, in [0, π]).
+pub fn t_metrics(oris: &[f64]) -> EpisodeMetrics {
+    let n = oris.len() as f64;
+    let ok = oris.iter().filter(|&&d| d < T_SUCCESS_ORI).count();
+    EpisodeMetrics {
+        success: ok == oris.len(),
+        success_frac: ok as f64 / n,
+        max_obj_dist: None,
+        avg_obj_dist: None,
+        avg_ori_dist: Some(oris.iter().sum::<f64>() / n),
+        tasks_completed: None,
+    }
+}
+
+/// Validates an action of one environment.
+pub fn check_action(action: &[f32]) -> Result<[f32; 3], EnvError> {
+    let a: [f32; 3] = action.try_into().map_err(|_| {
+        EnvError::Action(format!("expected 3 values (dx, dy, dz), got {}", action.len()))
+    })?;
+    if let Some(i) = a.iter().position(|v| !v.is_finite()) {
+        return Err(EnvError::Action(format!("component {i} is not finite: {a:?}")));
+    }
+    Ok(a)
+}
+
+/// Yaw of an orientation: the heading of its rotated x axis, in (−π, π]. Returns (tilt, yaw)
+/// where tilt is the angle between the rotated z axis and +z.
+fn yaw_of(q: DQuat) -> (f64, f64) {
+    let x = q * DVec3::X;
+    let z = q * DVec3::Z;
+    (z.z.clamp(-1.0, 1.0).acos(), x.y.atan2(x.x))
+}
+
+fn object_pose(b: &RigidBody) -> ObjectPose {
+    let t = b.translation();
+    let r = b.rotation();
+    let q = DQuat::from_xyzw(r.x as f64, r.y as f64, r.z as f64, r.w as f64);
+    ObjectPose {
+        pos: [t.x as f64, t.y as f64, t.z as f64],
+        yaw: yaw_of(q).1,
+        quat: [q.x, q.y, q.z, q.w],
+    }
+}

@@ -1,0 +1,491 @@
+//! Scripted experts for PushCube and PushT.
+//!
+//! The original demonstrations come from a trained TD3+HER agent that is not published
+//! (push-envs-spec §11); these experts replace it. They read the ground-truth state and push
+//! the objects one by one, **in a random order drawn per episode**, so the demonstrations are
+//! multi-modal like the paper's. Each step:
+//! 1. pick the current object (the first in the episode's order that is not at its goal;
+//!    objects knocked away later are revisited);
+//! 2. choose a contact: behind the cube on the line to its goal, or, for a T-block, one of
+//!    three contacts that turn it the right way (stem side, bar back, bar front), preferring the
+//!    one whose push moves the block towards the table centre;
+//! 3. if the fingers sit at that contact, push a distance proportional to the remaining error;
+//!    otherwise move to a staging point behind the contact along a collision-free path (a
+//!    visibility graph around every object, inflated by the finger footprint).
+//!
+//! Motion is planned in the plane: the end effector's height is confined to a 1.5 cm band.
+
+use crate::config::Task;
+use crate::env::{ObjectPose, PushEnv};
+use crate::geometry::{CUBE_SIZE, EE_LIMITS_HI, EE_LIMITS_LO, T_BOXES};
+use ec_data::metrics::angle_distance;
+use glam::DVec2;
+use rand::SeedableRng;
+use rand::seq::SliceRandom;
+use rand_chacha::ChaCha8Rng;
+
+/// Tunable parameters of the experts (metres and radians).
+#[derive(Debug, Clone)]
+pub struct ExpertParams {
+    /// A cube closer than this to its goal is done.
+    pub cube_done: f64,
+    /// A done cube farther than this from its goal is pushed again.
+    pub cube_redo: f64,
+    /// A T-block whose yaw error is below this is done.
+    pub t_done: f64,
+    /// A done T-block whose yaw error exceeds this is turned again.
+    pub t_redo: f64,
+    /// Largest push per step.
+    pub max_push: f64,
+    /// Clearance kept between the fingers and objects while travelling.
+    pub clearance: f64,
+    /// Distance of the staging point behind the contact.
+    pub staging: f64,
+    /// Lateral tolerance for being "at the contact".
+    pub lateral_tol: f64,
+    /// Target height of the end effector (inside the 1.045–1.060 band).
+    pub height: f64,
+}
+
+impl Default for ExpertParams {
+    fn default() -> Self {
+        Self {
+            cube_done: 0.012,
+            cube_redo: 0.025,
+            t_done: 0.05,
+            t_redo: 0.15,
+            max_push: 0.05,
+            clearance: 0.008,
+            staging: 0.035,
+            lateral_tol: 0.008,
+            height: 1.0525,
+        }
+    }
+}
+
+/// An oriented rectangle in the plane: an obstacle or part of one.
+#[derive(Debug, Clone, Copy)]
+struct Rect {
+    center: DVec2,
+    /// unit x axis of the rectangle
+    axis: DVec2,
+    half: DVec2,
+}
+
+impl Rect {
+    fn to_local(&self, p: DVec2) -> DVec2 {
+        let d = p - self.center;
+        DVec2::new(d.dot(self.axis), d.dot(self.axis.perp()))
+    }
+
+    fn to_world(&self, l: DVec2) -> DVec2 {
+        self.center + self.axis * l.x + self.axis.perp() * l.y
+    }
+
+    /// Distance from a point to the rectangle (0 inside).
+    fn dist_point(&self, p: DVec2) -> f64 {
+        let l = self.to_local(p);
+        let q = (l.abs() - self.half).max(DVec2::ZERO);
+        q.length()
+    }
+
+    /// Distance from segment ab to the rectangle (0 if they intersect).
+    fn dist_segment(&self, a: DVec2, b: DVec2) -> f64 {
+        let la = self.to_local(a);
+        let lb = self.to_local(b);
+        if segment_hits_box(la, lb, self.half) {
+            return 0.0;
+        }
+        let mut d = self.dist_point(a).min(self.dist_point(b));
+        for sx in [-1.0, 1.0] {
+            for sy in [-1.0, 1.0] {
+                let c = DVec2::new(sx * self.half.x, sy * self.half.y);
+                d = d.min(point_segment_dist(c, la, lb));
+            }
+        }
+        d
+    }
+}
+
+fn point_segment_dist(p: DVec2, a: DVec2, b: DVec2) -> f64 {
+    let ab = b - a;
+    let len2 = ab.length_squared();
+    let t = if len2 > 0.0 { ((p - a).dot(ab) / len2).clamp(0.0, 1.0) } else { 0.0 };
+    (a + ab * t - p).length()
+}
+
+/// Liang–Barsky: does segment ab (box-local) meet the axis-aligned box [−half, half]?
+fn segment_hits_box(a: DVec2, b: DVec2, half: DVec2) -> bool {
+    let d = b - a;
+    let (mut t0, mut t1) = (0.0f64, 1.0f64);
+    for (p, q) in [
+        (-d.x, a.x + half.x),
+        (d.x, half.x - a.x),
+        (-d.y, a.y + half.y),
+        (d.y, half.y - a.y),
+    ] {
+        if p == 0.0 {
+            if q < 0.0 {
+                return false;
+            }
+        } else {
+            let r = q / p;
+            if p < 0.0 {
+                t0 = t0.max(r);
+            } else {
+                t1 = t1.min(r);
+            }
+            if t0 > t1 {
+                return false;
+            }
+        }
+    }
+    true
+}
+
+fn xy(p: &ObjectPose) -> DVec2 {
+    DVec2::new(p.pos[0], p.pos[1])
+}
+
+fn wrap(a: f64) -> f64 {
+    let t = std::f64::consts::TAU;
+    let r = (a + std::f64::consts::PI).rem_euclid(t) - std::f64::consts::PI;
+    if r <= -std::f64::consts::PI { r + t } else { r }
+}
+
+/// The rectangles that make up object `pose` of `task`.
+fn object_rects(task: Task, pose: &ObjectPose) -> Vec<Rect> {
+    let c = xy(pose);
+    let axis = DVec2::new(pose.yaw.cos(), pose.yaw.sin());
+    match task {
+        Task::PushCube => {
+            vec![Rect { center: c, axis, half: DVec2::splat(CUBE_SIZE as f64 / 2.0) }]
+        }
+        Task::PushT => {
+            // Bar (three cubes) and stem (two boxes) as two rectangles.
+            let bar = Rect { center: c, axis, half: DVec2::new(0.015, 0.045) };
+            let stem_c = DVec2::new(
+                (T_BOXES[3].0[0] + T_BOXES[4].0[0]) as f64 / 2.0,
+                0.0,
+            );
+            let stem = Rect { center: c, axis, half: DVec2::new(0.03, 0.01) };
+            let stem = Rect { center: stem.to_world(stem_c), ..stem };
+            vec![bar, stem]
+        }
+    }
+}
+
+/// The scripted expert of one environment.
+pub struct Expert {
+    params: ExpertParams,
+    order: Vec<usize>,
+    done: Vec<bool>,
+    current: Option<usize>,
+    /// Which T contact is in use (index into the candidates), kept while it stays valid.
+    t_contact: Option<usize>,
+    /// Finger footprint half extents in world xy (axis-aligned, the orientation is held).
+    pusher_half: DVec2,
+}
+
+/// One way to push an object: where the finger centre sits and the push direction (world).
+#[derive(Debug, Clone, Copy)]
+struct Contact {
+    at: DVec2,
+    dir: DVec2,
+}
+
+impl Expert {
+    /// A new expert for the episode currently loaded in `env`; `seed` draws the object order.
+    pub fn new(env: &PushEnv, seed: u64, params: ExpertParams) -> Self {
+        let n = env.config().num_objects;
+        let mut rng = ChaCha8Rng::seed_from_u64(seed ^ 0x4558_5045_5254);
+        let mut order: Vec<usize> = (0..n).collect();
+        order.shuffle(&mut rng);
+        let f = env.pusher_footprint();
+        Self {
+            params,
+            order,
+            done: vec![false; n],
+            current: None,
+            t_contact: None,
+            pusher_half: DVec2::new(f[0], f[1]),
+        }
+    }
+
+    /// The order in which this episode's objects are pushed.
+    pub fn order(&self) -> &[usize] {
+        &self.order
+    }
+
+    /// The pusher's extent from its centre along unit direction `d` (support of the footprint).
+    fn support(&self, d: DVec2) -> f64 {
+        d.x.abs() * self.pusher_half.x + d.y.abs() * self.pusher_half.y
+    }
+
+    fn inflation(&self) -> f64 {
+        self.pusher_half.length() + self.params.clearance
+    }
+
+    /// The action for the current state of `env`.
+    pub fn act(&mut self, env: &PushEnv) -> [f32; 3] {
+        let task = env.config().task;
+        let poses = env.object_poses();
+        let err: Vec<f64> = (0..poses.len())
+            .map(|j| {
+                let g = env.goal_pose(j);
+                match task {
+                    Task::PushCube => (xy(&poses[j]) - xy(&g)).length(),
+                    Task::PushT => angle_distance(poses[j].yaw, g.yaw),
+                }
+            })
+            .collect();
+        let (done_tol, redo_tol) = match task {
+            Task::PushCube => (self.params.cube_done, self.params.cube_redo),
+            Task::PushT => (self.params.t_done, self.params.t_redo),
+        };
+        for (j, &e) in err.iter().enumerate() {
+            if e < done_tol {
+                self.done[j] = true;
+            } else if e > redo_tol {
+                self.done[j] = false;
+            }
+        }
+        if let Some(c) = self.current
+            && self.done[c]
+        {
+            self.current = None;
+            self.t_contact = None;
+        }
+        if self.current.is_none() {
+            self.current = self.order.iter().copied().find(|&j| !self.done[j]);
+        }
+        let ee3 = env.ee_pos();
+        let ee = DVec2::new(ee3.x, ee3.y);
+        let Some(j) = self.current else {
+            return self.action_towards(ee3, ee);
+        };
+        let goal = env.goal_pose(j);
+        let obstacles: Vec<Rect> = poses.iter().flat_map(|p| object_rects(task, p)).collect();
+        let contacts = match task {
+            Task::PushCube => vec![self.cube_contact(&poses[j], &goal)],
+            Task::PushT => self.t_contacts(&poses[j], &goal),
+        };
+        let pick = match task {
+            Task::PushCube => 0,
+            Task::PushT => self.pick_t_contact(&contacts, &poses[j], ee, &obstacles),
+        };
+        let c = contacts[pick];
+        let push_len = match task {
+            Task::PushCube => err[j].min(self.params.max_push),
+            Task::PushT => {
+                // Roughly the arc length at the lever arm, at least a small nudge.
+                (err[j] * 0.05).clamp(0.008, self.params.max_push * 0.6)
+            }
+        };
+        // At the contact: behind it along the push direction, laterally aligned.
+        let rel = ee - c.at;
+        let along = rel.dot(c.dir);
+        let lateral = rel.perp_dot(c.dir).abs();
+        let target = if along > -self.params.staging - 0.01
+            && along < 0.01
+            && lateral < self.params.lateral_tol
+        {
+            c.at + c.dir * push_len
+        } else {
+            let staging = c.at - c.dir * self.params.staging;
+            self.next_waypoint(ee, staging, &obstacles)
+        };
+        self.action_towards(ee3, target)
+    }
+
+    fn action_towards(&self, ee: glam::DVec3, target: DVec2) -> [f32; 3] {
+        let lo = DVec2::new(EE_LIMITS_LO[0], EE_LIMITS_LO[1]);
+        let hi = DVec2::new(EE_LIMITS_HI[0], EE_LIMITS_HI[1]);
+        let t = target.clamp(lo, hi);
+        let s = 0.125;
+        let a = [(t.x - ee.x) / s, (t.y - ee.y) / s, (self.params.height - ee.z) / s];
+        a.map(|v| v.clamp(-1.0, 1.0) as f32)
+    }
+
+    fn cube_contact(&self, cube: &ObjectPose, goal: &ObjectPose) -> Contact {
+        let p = xy(cube);
+        let d = xy(goal) - p;
+        let dir = d.try_normalize().unwrap_or(DVec2::X);
+        // Distance from the cube centre to its surface along -dir (the cube may have turned).
+        let axis = DVec2::new(cube.yaw.cos(), cube.yaw.sin());
+        let h = CUBE_SIZE as f64 / 2.0;
+        let surf = h * (dir.dot(axis).abs() + dir.perp_dot(axis).abs());
+        Contact { at: p - dir * (surf + self.support(dir) + 0.002), dir }
+    }
+
+    /// The three contacts that turn T-block `t` towards `goal`'s yaw (see the module doc).
+    fn t_contacts(&self, t: &ObjectPose, goal: &ObjectPose) -> Vec<Contact> {
+        let e = wrap(goal.yaw - t.yaw);
+        let s = if e >= 0.0 { 1.0 } else { -1.0 };
+        let c = xy(t);
+        let u = DVec2::new(t.yaw.cos(), t.yaw.sin());
+        let n = u.perp();
+        let world = |bx: f64, by: f64| c + u * bx + n * by;
+        let wdir = |dx: f64, dy: f64| (u * dx + n * dy).normalize();
+        // (surface point, push direction) in the body frame, for a counter-clockwise turn; the
+        // clockwise ones are mirrored across the stem axis.
+        let body = [
+            ((0.062, -0.010 * s), (0.0, s)),   // stem side, pushed sideways
+            ((-0.015, -0.035 * s), (1.0, 0.0)), // bar back, pushed forward
+            ((0.015, 0.035 * s), (-1.0, 0.0)), // bar front, pushed back
+        ];
+        body.iter()
+            .map(|&((px, py), (dx, dy))| {
+                let dir = wdir(dx, dy);
+                Contact { at: world(px, py) - dir * (self.support(dir) + 0.002), dir }
+            })
+            .collect()
+    }
+
+    fn pick_t_contact(&mut self, cs: &[Contact], t: &ObjectPose, ee: DVec2, obs: &[Rect]) -> usize {
+        let lo = DVec2::new(EE_LIMITS_LO[0], EE_LIMITS_LO[1]);
+        let hi = DVec2::new(EE_LIMITS_HI[0], EE_LIMITS_HI[1]);
+        let com = xy(t) + DVec2::new(t.yaw.cos(), t.yaw.sin()) * 0.0138;
+        let infl = self.inflation() - 0.004;
+        let cost = |i: usize, c: &Contact| -> f64 {
+            let staging = c.at - c.dir * self.params.staging;
+            let reachable = staging.clamp(lo, hi).distance(staging) < 1e-9;
+            // Is the staging point clear of the *other* parts of the scene?
+            let blocked = obs.iter().any(|r| r.dist_point(staging) < infl);
+            let mut k = 0.0;
+            if !reachable || blocked {
+                k += 10.0;
+            }
+            // Prefer pushes that move the block towards the table centre, more so near edges.
+            let edge = (com.x.abs() / 0.15).max(com.y.abs() / 0.2);
+            k += c.dir.dot(com.normalize_or_zero()) * (0.3 + edge);
+            k += ee.distance(staging) * 2.0;
+            if self.t_contact == Some(i) {
+                k -= 0.3;
+            }
+            k
+        };
+        let best = (0..cs.len())
+            .min_by(|&a, &b| cost(a, &cs[a]).total_cmp(&cost(b, &cs[b])))
+            .unwrap_or(0);
+        self.t_contact = Some(best);
+        best
+    }
+
+    /// The next point on a collision-free path from `from` to `to` around `obs`.
+    fn next_waypoint(&self, from: DVec2, to: DVec2, obs: &[Rect]) -> DVec2 {
+        let infl = self.inflation();
+        let lo = DVec2::new(EE_LIMITS_LO[0], EE_LIMITS_LO[1]);
+        let hi = DVec2::new(EE_LIMITS_HI[0], EE_LIMITS_HI[1]);
+        // If the fingers are inside an obstacle's margin (just after a push), step out first.
+        if let Some(r) = obs.iter().filter(|r| r.dist_point(from) < infl * 0.9).min_by(|a, b| {
+            a.dist_point(from).total_cmp(&b.dist_point(from))
+        }) {
+            let l = r.to_local(from);
+            let q = l.abs() - r.half;
+            let out = if q.x > q.y {
+                DVec2::new(l.x.signum(), 0.0)
+            } else {
+                DVec2::new(0.0, l.y.signum())
+            };
+            let out_w = r.axis * out.x + r.axis.perp() * out.y;
+            let toward = (to - from).normalize_or_zero();
+            // Leave sideways-towards the target when possible.
+            let dir = (out_w + toward * 0.5).normalize_or_zero();
+            return from + dir * (infl - r.dist_point(from) + 0.01).max(0.01);
+        }
+        let clear = |a: DVec2, b: DVec2| obs.iter().all(|r| r.dist_segment(a, b) >= infl - 0.002);
+        if clear(from, to) {
+            return to;
+        }
+        // Visibility graph over points around every rectangle corner and edge.
+        let mut nodes = vec![from, to];
+        let m = infl + 0.004;
+        for r in obs {
+            for (lx, ly) in [
+                (1.0, 1.0),
+                (1.0, -1.0),
+                (-1.0, 1.0),
+                (-1.0, -1.0),
+                (1.0, 0.0),
+                (-1.0, 0.0),
+                (0.0, 1.0),
+                (0.0, -1.0),
+            ] {
+                let l = DVec2::new(lx * (r.half.x + m), ly * (r.half.y + m));
+                let p = r.to_world(l);
+                if p.clamp(lo, hi) == p && obs.iter().all(|o| o.dist_point(p) >= infl) {
+                    nodes.push(p);
+                }
+            }
+        }
+        // Dijkstra with lazily checked edges (node 0 = start, node 1 = goal).
+        let k = nodes.len();
+        let mut dist = vec![f64::INFINITY; k];
+        let mut prev = vec![usize::MAX; k];
+        let mut seen = vec![false; k];
+        dist[0] = 0.0;
+        loop {
+            let Some(u) = (0..k)
+                .filter(|&i| !seen[i] && dist[i].is_finite())
+                .min_by(|&a, &b| dist[a].total_cmp(&dist[b]))
+            else {
+                break;
+            };
+            if u == 1 {
+                break;
+            }
+            seen[u] = true;
+            for v in 0..k {
+                if seen[v] || v == u {
+                    continue;
+                }
+                let d = dist[u] + nodes[u].distance(nodes[v]);
+                if d < dist[v] && clear(nodes[u], nodes[v]) {
+                    dist[v] = d;
+                    prev[v] = u;
+                }
+            }
+        }
+        if prev[1] == usize::MAX {
+            // No clear path (the staging point is boxed in): go straight and accept contact.
+            return to;
+        }
+        let mut v = 1;
+        while prev[v] != 0 {
+            v = prev[v];
+        }
+        nodes[v]
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn segment_rect_distance_matches_hand_computed_cases() {
+        let r = Rect { center: DVec2::ZERO, axis: DVec2::X, half: DVec2::new(0.1, 0.05) };
+        // Passing above the box at height 0.15: distance 0.1.
+        let d = r.dist_segment(DVec2::new(-1.0, 0.15), DVec2::new(1.0, 0.15));
+        assert!((d - 0.1).abs() < 1e-12, "{d}");
+        // Crossing it.
+        assert_eq!(r.dist_segment(DVec2::new(-1.0, 0.0), DVec2::new(1.0, 0.0)), 0.0);
+        // Ending short of a corner: from (0.2, 0.2) to (0.3, 0.3), nearest corner (0.1, 0.05).
+        let d = r.dist_segment(DVec2::new(0.2, 0.2), DVec2::new(0.3, 0.3));
+        assert!((d - (0.1f64.powi(2) + 0.15f64.powi(2)).sqrt()).abs() < 1e-12, "{d}");
+        // Rotated by 90°: the long side is along y now.
+        let r = Rect { axis: DVec2::Y, ..r };
+        assert!((r.dist_point(DVec2::new(0.0, 0.2)) - 0.1).abs() < 1e-12);
+        assert!((r.dist_point(DVec2::new(0.15, 0.0)) - 0.1).abs() < 1e-12);
+    }
+
+    #[test]
+    fn wrap_stays_in_range() {
+        for a in [-10.0, -3.2, -1.0, 0.0, 3.2, 7.0] {
+            let w = wrap(a);
+            assert!(w > -std::f64::consts::PI - 1e-12 && w <= std::f64::consts::PI + 1e-12);
+            assert!(((w - a) / std::f64::consts::TAU).fract().abs() < 1e-9 || ((w - a) / std::f64::consts::TAU).fract().abs() > 1.0 - 1e-9);
+        }
+    }
+}

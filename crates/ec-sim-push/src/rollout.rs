@@ -1,0 +1,253 @@
+//! Rolling out policies in batches of environments: expert evaluation and dataset collection.
+
+use crate::batch::PushBatch;
+use crate::config::PushEnvConfig;
+use crate::expert::{Expert, ExpertParams};
+use crate::random::RandomPolicy;
+use ec_data::dataset::{DatasetSpec, DatasetWriter, EpisodeRecord, FieldData, FieldSpec};
+use ec_data::env::{BatchEnv, EnvError};
+use ec_data::metrics::EpisodeMetrics;
+use ec_data::seeds::{SeedDomain, episode_seed};
+use serde::{Deserialize, Serialize};
+use anyhow::Context;
+use std::path::Path;
+
+/// Which policy drives the episodes.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum PolicyKind {
+    /// The scripted expert (demonstrations).
+    Expert,
+    /// Uniform random actions (representation-learning images).
+    Random,
+}
+
+impl PolicyKind {
+    pub fn name(self) -> &'static str {
+        match self {
+            PolicyKind::Expert => "expert",
+            PolicyKind::Random => "random",
+        }
+    }
+
+    /// The seed stream of this kind of data.
+    pub fn seed_domain(self) -> SeedDomain {
+        match self {
+            PolicyKind::Expert => SeedDomain::Demos,
+            PolicyKind::Random => SeedDomain::RandomImages,
+        }
+    }
+}
+
+enum Policy {
+    Expert(Expert),
+    Random(RandomPolicy),
+}
+
+/// One recorded episode (all per-step arrays have `len` rows).
+#[derive(Debug, Clone)]
+pub struct Recorded {
+    pub seed: u64,
+    pub len: usize,
+    /// `[len, 3]`
+    pub actions: Vec<f32>,
+    /// `[len, K, F]`: the observation before each action
+    pub states: Vec<f32>,
+    /// `[K, F]`
+    pub goal_state: Vec<f32>,
+    /// `[len, 3]`: grip-site position (metres)
+    pub ee_pos: Vec<f32>,
+    /// `[len, N, 7]`: object position and quaternion (x, y, z, qx, qy, qz, qw)
+    pub object_poses: Vec<f32>,
+    /// `[len, 7]`: arm joint angles
+    pub arm_q: Vec<f32>,
+    /// `[N, 7]`; hidden goal objects (PushT with fewer colours) are all zeros
+    pub goal_object_poses: Vec<f32>,
+    /// `[7]`
+    pub goal_arm_q: Vec<f32>,
+    /// `[N]` palette indices
+    pub colors: Vec<f32>,
+    pub metrics: EpisodeMetrics,
+}
+
+fn pose7(p: &crate::env::ObjectPose) -> [f32; 7] {
+    let [x, y, z] = p.pos;
+    let [qx, qy, qz, qw] = p.quat;
+    [x, y, z, qx, qy, qz, qw].map(|v| v as f32)
+}
+
+/// Runs `seeds.len()` episodes of `policy` in batches of `batch` environments, calling `on_episode`
+/// for every finished episode in seed order. Deterministic: results depend only on the seeds.
+pub fn run_episodes(
+    cfg: &PushEnvConfig,
+    policy: PolicyKind,
+    seeds: &[u64],
+    batch: usize,
+    mut on_episode: impl FnMut(Recorded) -> Result<(), EnvError>,
+) -> Result<(), EnvError> {
+    let batch = batch.clamp(1, seeds.len().max(1));
+    let mut envs = PushBatch::new(cfg, batch)?;
+    let [k, f] = envs.entity_shape();
+    let n = cfg.num_objects;
+    let t_len = cfg.episode_len;
+    for chunk in seeds.chunks(batch) {
+        if chunk.len() != envs.num_envs() {
+            envs = PushBatch::new(cfg, chunk.len())?;
+        }
+        envs.reset(chunk)?;
+        let mut policies: Vec<Policy> = envs
+            .envs()
+            .iter()
+            .zip(chunk)
+            .map(|(e, &s)| match policy {
+                PolicyKind::Expert => Policy::Expert(Expert::new(e, s, ExpertParams::default())),
+                PolicyKind::Random => Policy::Random(RandomPolicy::new(s)),
+            })
+            .collect();
+        let mut recs: Vec<Recorded> = envs
+            .envs()
+            .iter()
+            .zip(chunk)
+            .map(|(e, &s)| {
+                let g = e.goal();
+                Recorded {
+                    seed: s,
+                    len: t_len,
+                    actions: Vec::with_capacity(t_len * 3),
+                    states: Vec::with_capacity(t_len * k * f),
+                    goal_state: e.goal_entity_state(),
+                    ee_pos: Vec::with_capacity(t_len * 3),
+                    object_poses: Vec::with_capacity(t_len * n * 7),
+                    arm_q: Vec::with_capacity(t_len * 7),
+                    goal_object_poses: g
+                        .objects
+                        .iter()
+                        .flat_map(|o| o.as_ref().map(pose7).unwrap_or([0.0; 7]))
+                        .collect(),
+                    goal_arm_q: g.arm_q.map(|v| v as f32).to_vec(),
+                    colors: e.colors().iter().map(|&c| c as f32).collect(),
+                    metrics: e.metrics(),
+                }
+            })
+            .collect();
+        let mut actions = vec![0f32; chunk.len() * 3];
+        for _ in 0..t_len {
+            for (i, e) in envs.envs().iter().enumerate() {
+                let a = match &mut policies[i] {
+                    Policy::Expert(x) => x.act(e),
+                    Policy::Random(r) => r.act(),
+                };
+                actions[i * 3..i * 3 + 3].copy_from_slice(&a);
+                let r = &mut recs[i];
+                r.actions.extend_from_slice(&a);
+                r.states.extend(e.entity_state());
+                r.ee_pos.extend(e.ee_pos().to_array().map(|v| v as f32));
+                r.object_poses.extend(e.object_poses().iter().flat_map(pose7));
+                r.arm_q.extend(e.arm_q().map(|v| v as f32));
+            }
+            envs.step(&actions)?;
+        }
+        for (r, m) in recs.iter_mut().zip(envs.metrics()) {
+            r.metrics = m;
+        }
+        for r in recs {
+            on_episode(r)?;
+        }
+    }
+    Ok(())
+}
+
+/// The episode seeds of a dataset or evaluation run.
+pub fn seeds_for(domain: SeedDomain, base: u64, episodes: usize) -> Vec<u64> {
+    (0..episodes as u64).map(|i| episode_seed(domain, base, i)).collect()
+}
+
+/// The dataset fields written for `cfg` (ground truth only; images and particles are added by
+/// the renderer and the encoder).
+pub fn dataset_fields(cfg: &PushEnvConfig) -> Vec<FieldSpec> {
+    let n = cfg.num_objects;
+    let kf = vec![n + 1, cfg.entity_features()];
+    vec![
+        FieldSpec::step_f32("actions", vec![3]),
+        FieldSpec::step_f32("states", kf.clone()),
+        FieldSpec::episode_f32("goal_state", kf),
+        FieldSpec::step_f32("ee_pos", vec![3]),
+        FieldSpec::step_f32("object_poses", vec![n, 7]),
+        FieldSpec::step_f32("arm_q", vec![7]),
+        FieldSpec::episode_f32("goal_object_poses", vec![n, 7]),
+        FieldSpec::episode_f32("goal_arm_q", vec![7]),
+        FieldSpec::episode_f32("colors", vec![n]),
+    ]
+}
+
+impl Recorded {
+    /// The dataset record of this episode.
+    pub fn into_record(self) -> EpisodeRecord {
+        let f = |name: &str, v: Vec<f32>| (name.to_string(), FieldData::F32(v));
+        EpisodeRecord {
+            seed: self.seed,
+            len: self.len,
+            success: self.metrics.success,
+            fields: vec![
+                f("actions", self.actions),
+                f("states", self.states),
+                f("goal_state", self.goal_state),
+                f("ee_pos", self.ee_pos),
+                f("object_poses", self.object_poses),
+                f("arm_q", self.arm_q),
+                f("goal_object_poses", self.goal_object_poses),
+                f("goal_arm_q", self.goal_arm_q),
+                f("colors", self.colors),
+            ],
+        }
+    }
+}
+
+/// What a collection run produced.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct CollectSummary {
+    pub episodes: usize,
+    pub metrics: Vec<EpisodeMetrics>,
+}
+
+/// Collects `episodes` episodes of `policy` into a dataset at `out`; `progress` is called with
+/// the number of finished episodes.
+pub fn collect_dataset(
+    cfg: &PushEnvConfig,
+    policy: PolicyKind,
+    episodes: usize,
+    base_seed: u64,
+    batch: usize,
+    out: &Path,
+    mut progress: impl FnMut(usize),
+) -> anyhow::Result<CollectSummary> {
+    let seeds = seeds_for(policy.seed_domain(), base_seed, episodes);
+    let spec = DatasetSpec {
+        env: serde_json::to_value(cfg)?,
+        policy: policy.name().to_string(),
+        seed: base_seed,
+        max_len: cfg.episode_len,
+        episodes_per_shard: 64,
+        fields: dataset_fields(cfg),
+        extra: serde_json::Value::Null,
+    };
+    let mut writer = DatasetWriter::create(out, spec)
+        .with_context(|| format!("creating dataset {}", out.display()))?;
+    let mut metrics = Vec::with_capacity(episodes);
+    let mut write_err = None;
+    run_episodes(cfg, policy, &seeds, batch, |rec| {
+        metrics.push(rec.metrics);
+        if let Err(e) = writer.push(rec.into_record()) {
+            write_err = Some(e);
+            return Err(EnvError::Other("dataset write failed".into()));
+        }
+        progress(metrics.len());
+        Ok(())
+    })
+    .map_err(|e| match write_err.take() {
+        Some(w) => anyhow::Error::new(w),
+        None => anyhow::Error::new(e),
+    })?;
+    writer.finish()?;
+    Ok(CollectSummary { episodes, metrics })
+}

@@ -1,0 +1,197 @@
+//! `collect` and `expert-eval`.
+
+use anyhow::{Context, Result, bail};
+use clap::{Args, ValueEnum};
+use ec_data::metrics::MetricsSummary;
+use ec_data::seeds::SeedDomain;
+use ec_sim_push::rollout::{self, PolicyKind};
+use ec_sim_push::{PushEnvConfig, Task};
+use indicatif::{ProgressBar, ProgressStyle};
+use std::path::PathBuf;
+use std::time::Instant;
+
+#[derive(Clone, Copy, Debug, ValueEnum)]
+pub enum EnvName {
+    PushCube,
+    PushT,
+}
+
+impl EnvName {
+    fn task(self) -> Task {
+        match self {
+            EnvName::PushCube => Task::PushCube,
+            EnvName::PushT => Task::PushT,
+        }
+    }
+}
+
+/// The environment options shared by every verb.
+#[derive(Args, Clone, Debug)]
+pub struct EnvArgs {
+    /// Environment.
+    #[arg(long, value_enum)]
+    pub env: EnvName,
+    /// Number of objects (cubes or T-blocks).
+    #[arg(long, default_value_t = 1)]
+    pub objects: usize,
+    /// Distinct colours (PushT: distinct goal orientations); default one per object.
+    #[arg(long)]
+    pub num_colors: Option<usize>,
+    /// Draw the colours at random (out of 6) at every reset.
+    #[arg(long)]
+    pub rand_color: bool,
+    /// Steps per episode; default the paper's (cubes 30/50/100/150/200, T-blocks 50·N).
+    #[arg(long)]
+    pub episode_len: Option<usize>,
+}
+
+impl EnvArgs {
+    pub fn config(&self) -> Result<PushEnvConfig> {
+        let mut cfg = PushEnvConfig::new(self.env.task(), self.objects);
+        if let Some(c) = self.num_colors {
+            cfg.num_colors = c;
+        }
+        cfg.rand_color = self.rand_color;
+        if let Some(l) = self.episode_len {
+            cfg.episode_len = l;
+        }
+        cfg.validate()?;
+        Ok(cfg)
+    }
+}
+
+#[derive(Clone, Copy, Debug, ValueEnum)]
+pub enum PolicyName {
+    Expert,
+    Random,
+}
+
+#[derive(Args, Debug)]
+pub struct CollectArgs {
+    #[command(flatten)]
+    pub env: EnvArgs,
+    /// Number of episodes.
+    #[arg(long)]
+    pub episodes: usize,
+    /// Which policy acts.
+    #[arg(long, value_enum, default_value = "expert")]
+    pub policy: PolicyName,
+    /// Render per-view images at this square resolution (needs ec-render).
+    #[arg(long)]
+    pub images: Option<u32>,
+    /// Base seed; episode seeds are derived from it in the stream of the policy kind.
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    /// Environments stepped in parallel.
+    #[arg(long, default_value_t = 16)]
+    pub batch: usize,
+    /// Output dataset directory.
+    #[arg(long)]
+    pub out: PathBuf,
+}
+
+fn bar(len: usize, what: &str) -> ProgressBar {
+    let pb = ProgressBar::new(len as u64);
+    pb.set_style(
+        ProgressStyle::with_template(
+            "{msg} [{bar:30}] {pos}/{len} episodes  {elapsed_precise} elapsed, ETA {eta}",
+        )
+        .unwrap_or_else(|_| ProgressStyle::default_bar())
+        .progress_chars("=> "),
+    );
+    pb.set_message(what.to_string());
+    pb
+}
+
+pub fn collect(a: CollectArgs) -> Result<()> {
+    let cfg = a.env.config()?;
+    if a.episodes == 0 {
+        bail!("--episodes must be ≥ 1");
+    }
+    if let Some(res) = a.images {
+        bail!(
+            "--images {res}: the renderer (crate ec-render, issue 'ec-render') is not built yet; \
+             collect without --images for ground-truth datasets"
+        );
+    }
+    let policy = match a.policy {
+        PolicyName::Expert => PolicyKind::Expert,
+        PolicyName::Random => PolicyKind::Random,
+    };
+    let pb = bar(a.episodes, &format!("collect {} {}×{}", policy.name(), cfg.task.name(), cfg.num_objects));
+    let t0 = Instant::now();
+    let summary = rollout::collect_dataset(&cfg, policy, a.episodes, a.seed, a.batch, &a.out, |k| {
+        pb.set_position(k as u64)
+    })
+    .with_context(|| format!("collecting into {}", a.out.display()))?;
+    pb.finish();
+    let secs = t0.elapsed().as_secs_f64();
+    let m = MetricsSummary::from_episodes(&summary.metrics).context("no episodes")?;
+    println!(
+        "wrote {} episodes to {} in {:.1} s ({:.0} env steps/s)",
+        summary.episodes,
+        a.out.display(),
+        secs,
+        (summary.episodes * cfg.episode_len) as f64 / secs
+    );
+    print!("{}", m.to_table());
+    Ok(())
+}
+
+#[derive(Args, Debug)]
+pub struct ExpertEvalArgs {
+    #[command(flatten)]
+    pub env: EnvArgs,
+    /// Number of evaluation episodes (the paper uses 96).
+    #[arg(long, default_value_t = 96)]
+    pub episodes: usize,
+    /// Base seed of the evaluation stream.
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    /// Environments stepped in parallel.
+    #[arg(long, default_value_t = 16)]
+    pub batch: usize,
+    /// Print the summary as JSON instead of a table.
+    #[arg(long)]
+    pub json: bool,
+}
+
+pub fn expert_eval(a: ExpertEvalArgs) -> Result<()> {
+    let cfg = a.env.config()?;
+    if a.episodes == 0 {
+        bail!("--episodes must be ≥ 1");
+    }
+    let seeds = rollout::seeds_for(SeedDomain::Eval, a.seed, a.episodes);
+    let pb = bar(a.episodes, &format!("expert-eval {}×{}", cfg.task.name(), cfg.num_objects));
+    if a.json {
+        pb.set_draw_target(indicatif::ProgressDrawTarget::hidden());
+    }
+    let mut metrics = Vec::with_capacity(a.episodes);
+    let t0 = Instant::now();
+    rollout::run_episodes(&cfg, PolicyKind::Expert, &seeds, a.batch, |r| {
+        metrics.push(r.metrics);
+        pb.set_position(metrics.len() as u64);
+        Ok(())
+    })?;
+    pb.finish_and_clear();
+    let secs = t0.elapsed().as_secs_f64();
+    let m = MetricsSummary::from_episodes(&metrics).context("no episodes")?;
+    if a.json {
+        let out = serde_json::json!({
+            "env": cfg.task.name(), "objects": cfg.num_objects, "episode_len": cfg.episode_len,
+            "episodes": a.episodes, "seed": a.seed, "seconds": secs, "summary": m,
+        });
+        println!("{}", serde_json::to_string_pretty(&out)?);
+    } else {
+        println!(
+            "expert on {} with {} object(s), {} episodes of {} steps ({:.1} s):",
+            cfg.task.name(),
+            cfg.num_objects,
+            a.episodes,
+            cfg.episode_len,
+            secs
+        );
+        print!("{}", m.to_table());
+    }
+    Ok(())
+}

@@ -1,0 +1,39 @@
+//! `cargo xtask <verb>`: the pipeline of the EC-Diffuser workspace.
+//!
+//! Verbs: `collect` (episode datasets), `expert-eval` (scripted-expert metrics), `bench`
+//! (throughput), `reproduce` (the whole pipeline; stages that are not built yet are listed).
+
+mod bench;
+mod collect;
+mod reproduce;
+
+use clap::{Parser, Subcommand};
+
+#[derive(Parser)]
+#[command(name = "cargo xtask", about = "EC-Diffuser in Rust: the pipeline verbs", version)]
+struct Cli {
+    #[command(subcommand)]
+    cmd: Cmd,
+}
+
+#[derive(Subcommand)]
+enum Cmd {
+    /// Roll out a policy and write an episode dataset.
+    Collect(collect::CollectArgs),
+    /// Evaluate the scripted expert and print the paper's metrics.
+    ExpertEval(collect::ExpertEvalArgs),
+    /// Measure throughput (environment steps/s, ...).
+    Bench(bench::BenchArgs),
+    /// Run the whole pipeline on a preset and write the report.
+    Reproduce(reproduce::ReproduceArgs),
+}
+
+fn main() -> anyhow::Result<()> {
+    let cli = Cli::parse();
+    match cli.cmd {
+        Cmd::Collect(a) => collect::collect(a),
+        Cmd::ExpertEval(a) => collect::expert_eval(a),
+        Cmd::Bench(a) => bench::bench(a),
+        Cmd::Reproduce(a) => reproduce::reproduce(a),
+    }
+}
