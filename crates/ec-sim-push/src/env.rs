@@ -164,6 +164,32 @@ impl PushEnv {
         half
     }
 
+    /// World-space bounding boxes (min, max) of the hand's colliders, for tests and debugging.
+    pub fn hand_collider_aabbs(&self) -> Vec<([f32; 3], [f32; 3])> {
+        self.world.bodies[self.hand]
+            .colliders()
+            .iter()
+            .map(|&c| {
+                let a = self.world.colliders[c].compute_aabb();
+                (a.mins.to_array(), a.maxs.to_array())
+            })
+            .collect()
+    }
+
+    /// Active contacts as (body a, body b, penetration depth) — debugging aid.
+    pub fn debug_contacts(&self) -> Vec<String> {
+        self.world
+            .contact_pairs()
+            .filter(|p| p.has_any_active_contact())
+            .map(|p| {
+                let b1 = self.world.colliders[p.collider1].parent();
+                let b2 = self.world.colliders[p.collider2].parent();
+                let depth = p.manifolds().iter().flat_map(|m| m.points.iter()).map(|c| c.dist).fold(f32::INFINITY, f32::min);
+                format!("{b1:?}-{b2:?} d={depth:.4}")
+            })
+            .collect()
+    }
+
     /// Joint angles of the arm (from inverse kinematics of the tracked grip site).
     pub fn arm_q(&self) -> [f64; 7] {
         self.arm_q
@@ -262,6 +288,9 @@ impl PushEnv {
         w.gravity = Vec3::new(0.0, 0.0, p.gravity);
         w.integration_parameters.dt = p.dt;
         w.integration_parameters.num_solver_iterations = p.solver_iterations;
+        // Contact recycling keeps a pair's contact points while the pair moved less than 5 cm —
+        // larger than a cube — so a finger sliding past a cube dragged it by stale contacts.
+        w.integration_parameters.contact_recycling = false;
         let fixed_box = |half: [f32; 3], center: [f32; 3]| {
             ColliderBuilder::cuboid(half[0], half[1], half[2])
                 .translation(Vec3::from_array(center))

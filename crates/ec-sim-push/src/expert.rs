@@ -50,8 +50,8 @@ pub struct ExpertParams {
 impl Default for ExpertParams {
     fn default() -> Self {
         Self {
-            cube_done: 0.012,
-            cube_redo: 0.025,
+            cube_done: 0.018,
+            cube_redo: 0.03,
             t_done: 0.05,
             t_redo: 0.15,
             max_push: 0.05,
@@ -286,8 +286,10 @@ impl Expert {
         let rel = ee - c.at;
         let along = rel.dot(c.dir);
         let lateral = rel.perp_dot(c.dir).abs();
+        // The footprint is the fingers' bounding box over their whole height; at object height
+        // the tilted fingers reach less far, so the true contact lies up to ~1.5 cm further in.
         let target = if along > -self.params.staging - 0.01
-            && along < 0.01
+            && along < 0.025
             && lateral < self.params.lateral_tol
         {
             c.at + c.dir * push_len

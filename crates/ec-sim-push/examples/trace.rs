@@ -1,0 +1,53 @@
+//! Prints one expert episode step by step (for debugging the experts).
+//!
+//! `cargo run -p ec-sim-push --example trace -- push-cube 2 5` runs evaluation episode 5 with 2 cubes.
+
+use ec_data::seeds::SeedDomain;
+use ec_sim_push::expert::{Expert, ExpertParams};
+use ec_sim_push::rollout::seeds_for;
+use ec_sim_push::{PushEnv, PushEnvConfig, Task};
+
+fn main() -> Result<(), Box<dyn std::error::Error>> {
+    let args: Vec<String> = std::env::args().collect();
+    let task = Task::from_name(args.get(1).map(String::as_str).unwrap_or("push-cube"))?;
+    let n: usize = args.get(2).map(|s| s.parse()).transpose()?.unwrap_or(1);
+    let idx: usize = args.get(3).map(|s| s.parse()).transpose()?.unwrap_or(0);
+    let cfg = PushEnvConfig::new(task, n);
+    let seed = seeds_for(SeedDomain::Eval, 0, idx + 1)[idx];
+    let mut env = PushEnv::new(cfg.clone())?;
+    env.reset(seed)?;
+    let mut ex = Expert::new(&env, seed, ExpertParams::default());
+    println!("seed {seed:#x} order {:?}", ex.order());
+    for j in 0..n {
+        let g = env.goal_pose(j);
+        println!("goal {j}: ({:.3}, {:.3}) yaw {:.2}", g.pos[0], g.pos[1], g.yaw);
+    }
+    for t in 0..cfg.episode_len {
+        let a = ex.act(&env);
+        let e = env.ee_pos();
+        let objs: Vec<String> = env
+            .object_poses()
+            .iter()
+            .map(|p| format!("({:.3},{:.3},{:.3} y{:.2})", p.pos[0], p.pos[1], p.pos[2], p.yaw))
+            .collect();
+        println!(
+            "t{t:3} ee ({:.3},{:.3},{:.3}) a ({:.2},{:.2},{:.2}) {}",
+            e.x,
+            e.y,
+            e.z,
+            a[0],
+            a[1],
+            a[2],
+            objs.join(" ")
+        );
+        println!("     contacts {:?}", env.debug_contacts());
+        if t < 4 {
+            for (lo, hi) in env.hand_collider_aabbs() {
+                println!("     hand box {lo:.3?} .. {hi:.3?}");
+            }
+        }
+        env.step(&a)?;
+    }
+    println!("{:?}", env.metrics());
+    Ok(())
+}
