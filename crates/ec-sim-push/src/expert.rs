@@ -57,7 +57,7 @@ impl Default for ExpertParams {
             max_push: 0.05,
             clearance: 0.008,
             staging: 0.035,
-            lateral_tol: 0.008,
+            lateral_tol: 0.015,
             height: 1.0525,
         }
     }
@@ -256,7 +256,16 @@ impl Expert {
             self.current = None;
             self.t_contact = None;
         }
-        if self.current.is_none() {
+        if self.current.is_none() && task == Task::PushCube {
+            // The first object in the episode's order whose way to its goal is clear; if none
+            // is, the first one (it will be pushed around the blocker).
+            let pending: Vec<usize> = self.order.iter().copied().filter(|&j| !self.done[j]).collect();
+            self.current = pending
+                .iter()
+                .copied()
+                .find(|&j| self.cube_blocker(env, &poses, j).is_none())
+                .or(pending.first().copied());
+        } else if self.current.is_none() {
             self.current = self.order.iter().copied().find(|&j| !self.done[j]);
         }
         let ee3 = env.ee_pos();
@@ -267,7 +276,25 @@ impl Expert {
         let goal = env.goal_pose(j);
         let obstacles: Vec<Rect> = poses.iter().flat_map(|p| object_rects(task, p)).collect();
         let contacts = match task {
-            Task::PushCube => vec![self.cube_contact(&poses[j], &goal)],
+            Task::PushCube => {
+                // Around a blocking object: push to a point beside it first.
+                let via = self.cube_blocker(env, &poses, j).map(|k| {
+                    let p = xy(&poses[j]);
+                    let dir = (xy(&goal) - p).normalize_or_zero();
+                    let o = xy(&poses[k]);
+                    // Pass the blocker on the side the straight line already passes it.
+                    let side = if (o - p).dot(dir.perp()) > 0.0 { -1.0 } else { 1.0 };
+                    let v = o + dir.perp() * side * 0.065;
+                    let lo = DVec2::new(-0.2, -0.25);
+                    v.clamp(lo, -lo)
+                });
+                let mut target = goal;
+                if let Some(v) = via {
+                    target.pos[0] = v.x;
+                    target.pos[1] = v.y;
+                }
+                vec![self.cube_contact(&poses[j], &target)]
+            }
             Task::PushT => self.t_contacts(&poses[j], &goal),
         };
         let pick = match task {
@@ -289,7 +316,7 @@ impl Expert {
         // The footprint is the fingers' bounding box over their whole height; at object height
         // the tilted fingers reach less far, so the true contact lies up to ~1.5 cm further in.
         let target = if along > -self.params.staging - 0.01
-            && along < 0.025
+            && along < 0.03
             && lateral < self.params.lateral_tol
         {
             c.at + c.dir * push_len
@@ -307,6 +334,23 @@ impl Expert {
         let s = 0.125;
         let a = [(t.x - ee.x) / s, (t.y - ee.y) / s, (self.params.height - ee.z) / s];
         a.map(|v| v.clamp(-1.0, 1.0) as f32)
+    }
+
+    /// The nearest other object lying in the corridor that cube `j` sweeps on its way to its goal.
+    fn cube_blocker(&self, env: &PushEnv, poses: &[ObjectPose], j: usize) -> Option<usize> {
+        let p = xy(&poses[j]);
+        let g = xy(&env.goal_pose(j));
+        // Clearance between the swept cube's centre line and the other cube's surface.
+        let width = CUBE_SIZE as f64 * std::f64::consts::FRAC_1_SQRT_2 + 0.006;
+        (0..poses.len())
+            .filter(|&k| k != j)
+            .filter_map(|k| {
+                let r = object_rects(Task::PushCube, &poses[k])[0];
+                let d = r.dist_segment(p, g);
+                (d < width).then(|| (k, (xy(&poses[k]) - p).length()))
+            })
+            .min_by(|a, b| a.1.total_cmp(&b.1))
+            .map(|(k, _)| k)
     }
 
     fn cube_contact(&self, cube: &ObjectPose, goal: &ObjectPose) -> Contact {
