@@ -40,7 +40,9 @@ fn bench_env(a: &BenchArgs) -> Result<()> {
     }
     let threads = rayon::current_num_threads();
     let mut rows = Vec::new();
-    for (task, n) in [(Task::PushCube, 1), (Task::PushCube, 3), (Task::PushCube, 6), (Task::PushT, 3)] {
+    for (task, n) in
+        [(Task::PushCube, 1), (Task::PushCube, 3), (Task::PushCube, 6), (Task::PushT, 3)]
+    {
         let cfg = PushEnvConfig::new(task, n);
         let mut envs = PushBatch::new(&cfg, a.batch)?;
         let seeds: Vec<u64> = (0..a.batch as u64).collect();
@@ -65,8 +67,14 @@ fn bench_env(a: &BenchArgs) -> Result<()> {
     if a.json {
         println!("{}", serde_json::to_string_pretty(&rows)?);
     } else {
-        println!("environment throughput: {} envs batched, {} rayon threads, random actions", a.batch, threads);
-        println!("{:<10} {:>7} {:>14} {:>18} {:>10}", "env", "objects", "env steps/s", "physics steps/s", "reset ms");
+        println!(
+            "environment throughput: {} envs batched, {} rayon threads, random actions",
+            a.batch, threads
+        );
+        println!(
+            "{:<10} {:>7} {:>14} {:>18} {:>10}",
+            "env", "objects", "env steps/s", "physics steps/s", "reset ms"
+        );
         for r in &rows {
             println!(
                 "{:<10} {:>7} {:>14.0} {:>18.0} {:>10.2}",

@@ -118,12 +118,16 @@ pub fn collect(a: CollectArgs) -> Result<()> {
         PolicyName::Expert => PolicyKind::Expert,
         PolicyName::Random => PolicyKind::Random,
     };
-    let pb = bar(a.episodes, &format!("collect {} {}×{}", policy.name(), cfg.task.name(), cfg.num_objects));
+    let pb = bar(
+        a.episodes,
+        &format!("collect {} {}×{}", policy.name(), cfg.task.name(), cfg.num_objects),
+    );
     let t0 = Instant::now();
-    let summary = rollout::collect_dataset(&cfg, policy, a.episodes, a.seed, a.batch, &a.out, |k| {
-        pb.set_position(k as u64)
-    })
-    .with_context(|| format!("collecting into {}", a.out.display()))?;
+    let summary =
+        rollout::collect_dataset(&cfg, policy, a.episodes, a.seed, a.batch, &a.out, |k| {
+            pb.set_position(k as u64)
+        })
+        .with_context(|| format!("collecting into {}", a.out.display()))?;
     pb.finish();
     let secs = t0.elapsed().as_secs_f64();
     let m = MetricsSummary::from_episodes(&summary.metrics).context("no episodes")?;

@@ -47,8 +47,13 @@ struct Plan {
 
 fn plan(p: Preset) -> Plan {
     match p {
-        Preset::Smoke => Plan { envs: vec![(Task::PushCube, 1, 8), (Task::PushT, 1, 4)], eval_episodes: 8 },
-        Preset::Quick => Plan { envs: vec![(Task::PushCube, 1, 500), (Task::PushCube, 2, 500)], eval_episodes: 96 },
+        Preset::Smoke => {
+            Plan { envs: vec![(Task::PushCube, 1, 8), (Task::PushT, 1, 4)], eval_episodes: 8 }
+        }
+        Preset::Quick => Plan {
+            envs: vec![(Task::PushCube, 1, 500), (Task::PushCube, 2, 500)],
+            eval_episodes: 96,
+        },
         Preset::Cpu | Preset::Paper => Plan {
             envs: [1, 2, 3]
                 .into_iter()
@@ -75,7 +80,11 @@ pub fn reproduce(a: ReproduceArgs) -> Result<()> {
     println!("stages:");
     for (t, n, e) in &p.envs {
         println!("  [run]       expert demonstrations: {} × {n}, {e} episodes", t.name());
-        println!("  [run]       expert evaluation:     {} × {n}, {} episodes", t.name(), p.eval_episodes);
+        println!(
+            "  [run]       expert evaluation:     {} × {n}, {} episodes",
+            t.name(),
+            p.eval_episodes
+        );
     }
     for (s, why) in NOT_BUILT {
         println!("  [not built] {s}: {why}");
@@ -91,7 +100,10 @@ pub fn reproduce(a: ReproduceArgs) -> Result<()> {
         writeln!(report, "- {s}: {why}")?;
     }
     writeln!(report, "\n## Scripted expert (the demonstrator)\n")?;
-    writeln!(report, "| env | objects | demos | demo success | eval episodes | eval success | avg obj dist (m) | avg ori dist (rad) |")?;
+    writeln!(
+        report,
+        "| env | objects | demos | demo success | eval episodes | eval success | avg obj dist (m) | avg ori dist (rad) |"
+    )?;
     writeln!(report, "|---|---|---|---|---|---|---|---|")?;
     let mut results = Vec::new();
     for (task, n, episodes) in p.envs {
@@ -106,7 +118,8 @@ pub fn reproduce(a: ReproduceArgs) -> Result<()> {
             ok as f64 / ds.num_episodes() as f64
         } else {
             println!("demos {} × {n}: collecting {episodes} episodes", task.name());
-            let s = rollout::collect_dataset(&cfg, PolicyKind::Expert, episodes, 0, 16, &dir, |_| {})?;
+            let s =
+                rollout::collect_dataset(&cfg, PolicyKind::Expert, episodes, 0, 16, &dir, |_| {})?;
             MetricsSummary::from_episodes(&s.metrics).context("no episodes")?.success.mean
         };
         let seeds = rollout::seeds_for(SeedDomain::Eval, 0, p.eval_episodes);
@@ -116,7 +129,9 @@ pub fn reproduce(a: ReproduceArgs) -> Result<()> {
             Ok(())
         })?;
         let m = MetricsSummary::from_episodes(&metrics).context("no episodes")?;
-        let f = |x: Option<ec_data::metrics::MeanStd>| x.map(|v| format!("{:.4}", v.mean)).unwrap_or("–".into());
+        let f = |x: Option<ec_data::metrics::MeanStd>| {
+            x.map(|v| format!("{:.4}", v.mean)).unwrap_or("–".into())
+        };
         writeln!(
             report,
             "| {} | {n} | {episodes} | {demo:.3} | {} | {:.3} | {} | {} |",
@@ -126,8 +141,15 @@ pub fn reproduce(a: ReproduceArgs) -> Result<()> {
             f(m.avg_obj_dist),
             f(m.avg_ori_dist)
         )?;
-        println!("  expert {} × {n}: eval success {:.3} ({:.1} s)", task.name(), m.success.mean, t0.elapsed().as_secs_f64());
-        results.push(serde_json::json!({"env": task.name(), "objects": n, "demo_success": demo, "eval": m}));
+        println!(
+            "  expert {} × {n}: eval success {:.3} ({:.1} s)",
+            task.name(),
+            m.success.mean,
+            t0.elapsed().as_secs_f64()
+        );
+        results.push(
+            serde_json::json!({"env": task.name(), "objects": n, "demo_success": demo, "eval": m}),
+        );
     }
     write_atomic(&out.join("REPORT.md"), report.as_bytes())?;
     let json = serde_json::json!({"format": "ec-reproduce-results", "version": 1, "preset": name, "expert": results});

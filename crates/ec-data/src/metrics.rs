@@ -123,7 +123,8 @@ mod tests {
             avg_ori_dist: None,
             tasks_completed: None,
         };
-        let sum = MetricsSummary::from_episodes(&[m(true, 0.02), m(false, 0.06)]).expect("non-empty");
+        let sum =
+            MetricsSummary::from_episodes(&[m(true, 0.02), m(false, 0.06)]).expect("non-empty");
         assert_eq!(sum.success, MeanStd { mean: 0.5, std: 0.5 });
         assert!((sum.max_obj_dist.expect("present").mean - 0.04).abs() < 1e-12);
         assert!(sum.avg_ori_dist.is_none());

@@ -49,6 +49,8 @@ mod tests {
     use super::*;
     use std::collections::HashSet;
 
+    const PINNED_DEMOS_0_0: u64 = 0x1a70_6dd2_f4d1_97e6;
+
     #[test]
     fn domains_are_disjoint_and_recoverable() {
         let mut all = HashSet::new();
@@ -66,7 +68,12 @@ mod tests {
     #[test]
     fn seeds_are_stable() {
         // Pinned: changing the derivation silently changes every dataset.
-        assert_eq!(episode_seed(SeedDomain::Demos, 0, 0), episode_seed(SeedDomain::Demos, 0, 0));
+        assert_eq!(
+            episode_seed(SeedDomain::Demos, 0, 0),
+            PINNED_DEMOS_0_0,
+            "{:#x}",
+            episode_seed(SeedDomain::Demos, 0, 0)
+        );
         assert_ne!(episode_seed(SeedDomain::Demos, 0, 1), episode_seed(SeedDomain::Demos, 1, 0));
     }
 }

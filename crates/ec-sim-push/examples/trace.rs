@@ -40,12 +40,6 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
             a[2],
             objs.join(" ")
         );
-        println!("     contacts {:?}", env.debug_contacts());
-        if t < 4 {
-            for (lo, hi) in env.hand_collider_aabbs() {
-                println!("     hand box {lo:.3?} .. {hi:.3?}");
-            }
-        }
         env.step(&a)?;
     }
     println!("{:?}", env.metrics());

@@ -160,13 +160,17 @@ impl PushEnvConfig {
             return bad("episode_len must be ≥ 1, got 0".into());
         }
         let p = &self.physics;
-        if !(p.dt > 0.0 && p.dt.is_finite()) || p.steps_per_action == 0 || p.solver_iterations == 0 {
+        if !(p.dt > 0.0 && p.dt.is_finite()) || p.steps_per_action == 0 || p.solver_iterations == 0
+        {
             return bad(format!(
                 "physics needs dt > 0, steps_per_action ≥ 1 and solver_iterations ≥ 1, got {p:?}"
             ));
         }
         if !(self.control.omega > 0.0 && self.control.action_scale > 0.0) {
-            return bad(format!("control needs omega > 0 and action_scale > 0, got {:?}", self.control));
+            return bad(format!(
+                "control needs omega > 0 and action_scale > 0, got {:?}",
+                self.control
+            ));
         }
         Ok(())
     }

@@ -91,7 +91,11 @@ impl PushEnv {
             ee_target: ee_default,
             arm_q: panda::DEFAULT_Q,
             colors: (0..n).map(|j| j % cfg.num_colors).collect(),
-            goal: GoalSnapshot { objects: vec![None; n], ee_pos: ee_default.to_array(), arm_q: panda::DEFAULT_Q },
+            goal: GoalSnapshot {
+                objects: vec![None; n],
+                ee_pos: ee_default.to_array(),
+                arm_q: panda::DEFAULT_Q,
+            },
             seed: 0,
             steps: 0,
             cfg,
@@ -176,20 +180,6 @@ impl PushEnv {
             .collect()
     }
 
-    /// Active contacts as (body a, body b, penetration depth) — debugging aid.
-    pub fn debug_contacts(&self) -> Vec<String> {
-        self.world
-            .contact_pairs()
-            .filter(|p| p.has_any_active_contact())
-            .map(|p| {
-                let b1 = self.world.colliders[p.collider1].parent();
-                let b2 = self.world.colliders[p.collider2].parent();
-                let depth = p.manifolds().iter().flat_map(|m| m.points.iter()).map(|c| c.dist).fold(f32::INFINITY, f32::min);
-                format!("{b1:?}-{b2:?} d={depth:.4}")
-            })
-            .collect()
-    }
-
     /// Joint angles of the arm (from inverse kinematics of the tracked grip site).
     pub fn arm_q(&self) -> [f64; 7] {
         self.arm_q
@@ -245,6 +235,30 @@ impl PushEnv {
         Ok(())
     }
 
+    /// Like [`PushEnv::reset`] (the goal comes from `seed`), but the initial objects are placed
+    /// at `layout` (x, y, yaw per object), as the original's `reset(set_init_states=...)`.
+    pub fn reset_with_layout(
+        &mut self,
+        seed: u64,
+        layout: &[(f64, f64, f64)],
+    ) -> Result<(), EnvError> {
+        if layout.len() != self.cfg.num_objects {
+            return Err(EnvError::Config(format!(
+                "layout has {} objects, the environment {}",
+                layout.len(),
+                self.cfg.num_objects
+            )));
+        }
+        if let Some(bad) =
+            layout.iter().find(|(x, y, a)| !(x.is_finite() && y.is_finite() && a.is_finite()))
+        {
+            return Err(EnvError::Config(format!("layout entry {bad:?} is not finite")));
+        }
+        self.reset(seed)?;
+        self.build_world(layout, self.cfg.num_objects);
+        Ok(())
+    }
+
     /// Rejection-samples object xy (and yaw for T-blocks) as `_reset_init_cube_states`: object k
     /// keeps a minimum distance from the default EE and from objects 0..k.
     fn sample_layout(&self, rng: &mut ChaCha8Rng) -> Result<Vec<(f64, f64, f64)>, EnvError> {
@@ -284,8 +298,8 @@ impl PushEnv {
     /// (hidden from the goal). The arm returns to its default pose at rest.
     fn build_world(&mut self, layout: &[(f64, f64, f64)], placed: usize) {
         let p = &self.cfg.physics;
-        let mut w = PhysicsWorld::default();
-        w.gravity = Vec3::new(0.0, 0.0, p.gravity);
+        let mut w =
+            PhysicsWorld { gravity: Vec3::new(0.0, 0.0, p.gravity), ..PhysicsWorld::default() };
         w.integration_parameters.dt = p.dt;
         w.integration_parameters.num_solver_iterations = p.solver_iterations;
         // Contact recycling keeps a pair's contact points while the pair moved less than 5 cm —
@@ -384,12 +398,20 @@ impl PushEnv {
         let s = self.cfg.control.action_scale;
         let lo = DVec3::from_array(EE_LIMITS_LO);
         let hi = DVec3::from_array(EE_LIMITS_HI);
-        let delta = DVec3::new(a[0] as f64, a[1] as f64, a[2] as f64).clamp(DVec3::splat(-1.0), DVec3::ONE) * s;
+        let delta = DVec3::new(a[0] as f64, a[1] as f64, a[2] as f64)
+            .clamp(DVec3::splat(-1.0), DVec3::ONE)
+            * s;
         self.ee_target = (self.ee_pos + delta).clamp(lo, hi);
         for _ in 0..self.cfg.physics.steps_per_action {
             self.physics_step();
         }
-        let ik = self.kin.solve_ik_weighted(&self.arm_q, self.ee_pos, self.ee_rot, &panda::IkOptions::default(), 0.1);
+        let ik = self.kin.solve_ik_weighted(
+            &self.arm_q,
+            self.ee_pos,
+            self.ee_rot,
+            &panda::IkOptions::default(),
+            0.1,
+        );
         self.arm_q = ik.q;
         self.steps += 1;
         Ok(())
@@ -408,7 +430,11 @@ impl PushEnv {
         self.entities(self.goal.ee_pos, goals.into_iter().map(Some))
     }
 
-    fn entities(&self, ee: [f64; 3], objects: impl Iterator<Item = Option<ObjectPose>>) -> Vec<f32> {
+    fn entities(
+        &self,
+        ee: [f64; 3],
+        objects: impl Iterator<Item = Option<ObjectPose>>,
+    ) -> Vec<f32> {
         let n = self.cfg.num_objects;
         let f = self.cfg.entity_features();
         let with_yaw = self.cfg.task == Task::PushT;
@@ -515,5 +541,241 @@ fn object_pose(b: &RigidBody) -> ObjectPose {
         pos: [t.x as f64, t.y as f64, t.z as f64],
         yaw: yaw_of(q).1,
         quat: [q.x, q.y, q.z, q.w],
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::random::RandomPolicy;
+
+    fn cube_env(n: usize) -> PushEnv {
+        PushEnv::new(PushEnvConfig::new(Task::PushCube, n)).expect("valid config")
+    }
+
+    fn rollout_bits(task: Task, n: usize, seed: u64, steps: usize) -> Vec<u32> {
+        let mut env = PushEnv::new(PushEnvConfig::new(task, n)).expect("env");
+        env.reset(seed).expect("reset");
+        let mut pol = RandomPolicy::new(seed);
+        let mut bits = Vec::new();
+        for _ in 0..steps {
+            env.step(&pol.act()).expect("step");
+            bits.extend(env.entity_state().iter().map(|v| v.to_bits()));
+            bits.extend(
+                env.object_poses().iter().flat_map(|p| p.quat.map(|q| (q as f32).to_bits())),
+            );
+        }
+        bits
+    }
+
+    #[test]
+    fn same_seed_gives_bitwise_identical_rollouts() {
+        for task in [Task::PushCube, Task::PushT] {
+            let a = rollout_bits(task, 3, 11, 20);
+            let b = rollout_bits(task, 3, 11, 20);
+            assert_eq!(a, b, "{task:?}");
+            let c = rollout_bits(task, 3, 12, 20);
+            assert_ne!(a, c, "{task:?}: different seeds should differ");
+        }
+    }
+
+    #[test]
+    fn reset_is_independent_of_history() {
+        // An episode depends on its seed only, not on what ran before in the same env.
+        let mut env = cube_env(2);
+        env.reset(5).expect("reset");
+        let fresh = env.entity_state();
+        let mut pol = RandomPolicy::new(1);
+        for _ in 0..10 {
+            env.step(&pol.act()).expect("step");
+        }
+        env.reset(5).expect("reset");
+        assert_eq!(env.entity_state(), fresh);
+    }
+
+    #[test]
+    fn pushed_cube_moves_and_stays_on_the_table() {
+        let mut env = cube_env(1);
+        env.reset(3).expect("reset");
+        let cube = env.object_poses()[0];
+        // Go behind the cube (−x side, 6 cm away), then push through it along +x.
+        let behind = DVec3::new(cube.pos[0] - 0.06, cube.pos[1], 1.0525);
+        for _ in 0..6 {
+            let d = (behind - env.ee_pos()) / 0.125;
+            // Detour around the cube in y when the straight line would hit it.
+            env.step(&[d.x as f32, d.y as f32 + 0.3, d.z as f32]).expect("step");
+        }
+        for _ in 0..6 {
+            let d = (DVec3::new(behind.x, behind.y, 1.0525) - env.ee_pos()) / 0.125;
+            env.step(&[d.x as f32, d.y as f32, d.z as f32]).expect("step");
+        }
+        let before = env.object_poses()[0];
+        for _ in 0..2 {
+            env.step(&[0.5, 0.0, 0.0]).expect("step");
+        }
+        let after = env.object_poses()[0];
+        assert!(after.pos[0] - before.pos[0] > 0.03, "cube did not move: {before:?} -> {after:?}");
+        assert!(
+            (after.pos[2] - OBJECT_SPAWN_Z as f64).abs() < 0.005,
+            "cube left the table surface: {after:?}"
+        );
+    }
+
+    #[test]
+    fn objects_rest_on_the_table_under_random_actions() {
+        let mut env = cube_env(3);
+        env.reset(9).expect("reset");
+        let mut pol = RandomPolicy::new(9);
+        for _ in 0..40 {
+            env.step(&pol.act()).expect("step");
+            for p in env.object_poses() {
+                let on_table = p.pos[0].abs() < 0.25 && p.pos[1].abs() < 0.3;
+                if on_table {
+                    // Never sunk into the table (tunnelling or penetration).
+                    assert!(
+                        p.pos[2] > TABLE_TOP as f64 + 0.012,
+                        "object sank into the table: {p:?}"
+                    );
+                }
+                assert!(p.pos[2] > -0.01, "object fell through the ground: {p:?}");
+            }
+        }
+    }
+
+    #[test]
+    fn no_tunnelling_at_maximum_push_speed() {
+        // Full actions (0.125 m target steps) drive the fingers into a cube at the highest speed
+        // the controller reaches; the cube must be pushed ahead, never passed through.
+        let mut env = cube_env(1);
+        for y in [-0.01, 0.0, 0.012] {
+            env.reset_with_layout(0, &[(0.10, y, 0.0)]).expect("reset");
+            let start = env.object_poses()[0];
+            let mut peak_speed: f64 = 0.0;
+            for _ in 0..3 {
+                let before = env.ee_pos();
+                env.step(&[1.0, 0.0, 0.0]).expect("step");
+                peak_speed = peak_speed.max((env.ee_pos() - before).length() / (38.0 / 120.0));
+                let c = env.object_poses()[0];
+                let ee = env.ee_pos();
+                assert!(c.pos[0] > ee.x + 0.015, "fingers passed the cube: ee {ee:?}, cube {c:?}");
+            }
+            let end = env.object_poses()[0];
+            assert!(end.pos[0] - start.pos[0] > 0.1, "cube not pushed: {start:?} -> {end:?}");
+            assert!(peak_speed > 0.3, "not at full speed: {peak_speed} m/s");
+        }
+    }
+
+    #[test]
+    fn controller_follows_the_critically_damped_response() {
+        // One action from rest toward a free target completes (1+ωt)e^(−ωt) ≈ 90% of the step.
+        let mut env = cube_env(1);
+        env.reset(0).expect("reset");
+        for _ in 0..4 {
+            env.step(&[0.0, 0.0, 0.5]).expect("step"); // settle into the height band
+        }
+        let y0 = env.ee_pos().y;
+        let dy = if y0 < 0.0 { 0.5 } else { -0.5 };
+        env.step(&[0.0, dy, 0.0]).expect("step");
+        let moved = (env.ee_pos().y - y0).abs() / (0.125 * 0.5);
+        let w = 150f64.sqrt();
+        let t = 38.0 / 120.0;
+        let expected = 1.0 - (1.0 + w * t) * (-w * t).exp();
+        assert!((moved - expected).abs() < 0.02, "fraction {moved:.4}, expected {expected:.4}");
+    }
+
+    #[test]
+    fn bad_input_is_an_error_not_a_panic() {
+        let mut env = cube_env(1);
+        assert!(matches!(env.step(&[f32::NAN, 0.0, 0.0]), Err(EnvError::Action(_))));
+        assert!(matches!(env.step(&[0.0, f32::INFINITY, 0.0]), Err(EnvError::Action(_))));
+        let e = env.step(&[0.0, 0.0]).expect_err("wrong dimension");
+        assert!(e.to_string().contains("expected 3 values"), "{e}");
+        let e = PushEnv::new(PushEnvConfig::new(Task::PushCube, 0)).err().expect("zero objects");
+        assert!(e.to_string().contains("num_objects must be ≥ 1"), "{e}");
+        let mut cfg = PushEnvConfig::new(Task::PushT, 2);
+        cfg.num_colors = 3;
+        assert!(PushEnv::new(cfg).is_err());
+        let mut cfg = PushEnvConfig::new(Task::PushCube, 7);
+        cfg.rand_color = true;
+        assert!(PushEnv::new(cfg).is_err(), "7 distinct colours out of 6");
+    }
+
+    #[test]
+    fn layouts_respect_workspace_and_separation() {
+        for (task, n, min_d) in
+            [(Task::PushCube, 6, CUBE_MIN_SEPARATION), (Task::PushT, 3, T_MIN_SEPARATION)]
+        {
+            let mut env = PushEnv::new(PushEnvConfig::new(task, n)).expect("env");
+            for seed in 0..20 {
+                env.reset(seed).expect("reset");
+                let p = env.object_poses();
+                let ee = env.ee_pos();
+                for (j, a) in p.iter().enumerate() {
+                    // Objects may settle a little, so allow 2 mm.
+                    assert!(a.pos[0].abs() <= 0.152 && a.pos[1].abs() <= 0.202, "{a:?}");
+                    assert!((a.pos[0] - ee.x).hypot(a.pos[1] - ee.y) >= min_d - 0.002);
+                    for b in &p[..j] {
+                        assert!((a.pos[0] - b.pos[0]).hypot(a.pos[1] - b.pos[1]) >= min_d - 0.002);
+                    }
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn goal_procedure_pulls_the_arm_back_and_hides_extra_t_blocks() {
+        let mut cfg = PushEnvConfig::new(Task::PushT, 3);
+        cfg.num_colors = 1;
+        let mut env = PushEnv::new(cfg).expect("env");
+        env.reset(4).expect("reset");
+        let g = env.goal();
+        // Two steps of action (−1, 0, 0) from x ≈ 0: the EE ends near the −x limit.
+        assert!(g.ee_pos[0] < -0.2, "goal EE not pulled back: {:?}", g.ee_pos);
+        assert!(g.objects[0].is_some() && g.objects[1].is_none() && g.objects[2].is_none());
+        // All three T's share the single goal orientation; the initial EE is at the default.
+        let goal = env.goal_entity_state();
+        let f = env.config().entity_features();
+        assert_eq!(goal[f + 2], goal[2 * f + 2]);
+        assert_eq!(goal[f + 2], goal[3 * f + 2]);
+        assert!(env.ee_pos().x.abs() < 0.01);
+    }
+
+    #[test]
+    fn entity_state_layout() {
+        let mut env = PushEnv::new(PushEnvConfig::new(Task::PushT, 2)).expect("env");
+        env.reset(1).expect("reset");
+        let s = env.entity_state();
+        let f = 3 + 3;
+        assert_eq!(s.len(), 3 * f);
+        let p = env.object_poses();
+        for row in 0..3 {
+            let one_hot = &s[row * f + 3..(row + 1) * f];
+            let expect: Vec<f32> = (0..3).map(|i| if i == row { 1.0 } else { 0.0 }).collect();
+            assert_eq!(one_hot, expect.as_slice());
+        }
+        assert_eq!(s[f], p[0].pos[0] as f32);
+        assert_eq!(s[f + 2], p[0].yaw as f32);
+    }
+
+    #[test]
+    fn metric_definitions_match_hand_computed_cases() {
+        let m = cube_metrics(&[0.01, 0.039, 0.05]);
+        assert!(!m.success);
+        assert!((m.success_frac - 2.0 / 3.0).abs() < 1e-12);
+        assert_eq!(m.max_obj_dist, Some(0.05));
+        assert!((m.avg_obj_dist.expect("cubes") - 0.033).abs() < 1e-12);
+        assert!(cube_metrics(&[0.0399, 0.0]).success);
+        assert!(!cube_metrics(&[0.04]).success, "the threshold is strict");
+        let t = t_metrics(&[0.1, 0.29]);
+        assert!(t.success && t.max_obj_dist.is_none());
+        assert!((t.avg_ori_dist.expect("T") - 0.195).abs() < 1e-12);
+        assert!(!t_metrics(&[0.31, 0.0]).success);
+        // The env computes them from poses: a fresh episode far from its goal is no success.
+        let mut env = cube_env(1);
+        env.reset(2).expect("reset");
+        let p = env.object_poses()[0];
+        let g = env.goal_pose(0);
+        let d = (p.pos[0] - g.pos[0]).hypot(p.pos[1] - g.pos[1]);
+        assert_eq!(env.metrics().avg_obj_dist, Some(d));
     }
 }

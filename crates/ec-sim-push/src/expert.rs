@@ -73,12 +73,12 @@ struct Rect {
 }
 
 impl Rect {
-    fn to_local(&self, p: DVec2) -> DVec2 {
+    fn to_local(self, p: DVec2) -> DVec2 {
         let d = p - self.center;
         DVec2::new(d.dot(self.axis), d.dot(self.axis.perp()))
     }
 
-    fn to_world(&self, l: DVec2) -> DVec2 {
+    fn to_world(self, l: DVec2) -> DVec2 {
         self.center + self.axis * l.x + self.axis.perp() * l.y
     }
 
@@ -118,12 +118,9 @@ fn point_segment_dist(p: DVec2, a: DVec2, b: DVec2) -> f64 {
 fn segment_hits_box(a: DVec2, b: DVec2, half: DVec2) -> bool {
     let d = b - a;
     let (mut t0, mut t1) = (0.0f64, 1.0f64);
-    for (p, q) in [
-        (-d.x, a.x + half.x),
-        (d.x, half.x - a.x),
-        (-d.y, a.y + half.y),
-        (d.y, half.y - a.y),
-    ] {
+    for (p, q) in
+        [(-d.x, a.x + half.x), (d.x, half.x - a.x), (-d.y, a.y + half.y), (d.y, half.y - a.y)]
+    {
         if p == 0.0 {
             if q < 0.0 {
                 return false;
@@ -164,10 +161,7 @@ fn object_rects(task: Task, pose: &ObjectPose) -> Vec<Rect> {
         Task::PushT => {
             // Bar (three cubes) and stem (two boxes) as two rectangles.
             let bar = Rect { center: c, axis, half: DVec2::new(0.015, 0.045) };
-            let stem_c = DVec2::new(
-                (T_BOXES[3].0[0] + T_BOXES[4].0[0]) as f64 / 2.0,
-                0.0,
-            );
+            let stem_c = DVec2::new((T_BOXES[3].0[0] + T_BOXES[4].0[0]) as f64 / 2.0, 0.0);
             let stem = Rect { center: c, axis, half: DVec2::new(0.03, 0.01) };
             let stem = Rect { center: stem.to_world(stem_c), ..stem };
             vec![bar, stem]
@@ -259,7 +253,8 @@ impl Expert {
         if self.current.is_none() && task == Task::PushCube {
             // The first object in the episode's order whose way to its goal is clear; if none
             // is, the first one (it will be pushed around the blocker).
-            let pending: Vec<usize> = self.order.iter().copied().filter(|&j| !self.done[j]).collect();
+            let pending: Vec<usize> =
+                self.order.iter().copied().filter(|&j| !self.done[j]).collect();
             self.current = pending
                 .iter()
                 .copied()
@@ -376,9 +371,9 @@ impl Expert {
         // (surface point, push direction) in the body frame, for a counter-clockwise turn; the
         // clockwise ones are mirrored across the stem axis.
         let body = [
-            ((0.062, -0.010 * s), (0.0, s)),   // stem side, pushed sideways
+            ((0.062, -0.010 * s), (0.0, s)),    // stem side, pushed sideways
             ((-0.015, -0.035 * s), (1.0, 0.0)), // bar back, pushed forward
-            ((0.015, 0.035 * s), (-1.0, 0.0)), // bar front, pushed back
+            ((0.015, 0.035 * s), (-1.0, 0.0)),  // bar front, pushed back
         ];
         body.iter()
             .map(|&((px, py), (dx, dy))| {
@@ -405,15 +400,18 @@ impl Expert {
             // Prefer pushes that move the block towards the table centre, more so near edges.
             let edge = (com.x.abs() / 0.15).max(com.y.abs() / 0.2);
             k += c.dir.dot(com.normalize_or_zero()) * (0.3 + edge);
+            // The stem side has the longest lever arm: it turns the block most per push.
+            if i != 0 {
+                k += 0.25;
+            }
             k += ee.distance(staging) * 2.0;
             if self.t_contact == Some(i) {
                 k -= 0.3;
             }
             k
         };
-        let best = (0..cs.len())
-            .min_by(|&a, &b| cost(a, &cs[a]).total_cmp(&cost(b, &cs[b])))
-            .unwrap_or(0);
+        let best =
+            (0..cs.len()).min_by(|&a, &b| cost(a, &cs[a]).total_cmp(&cost(b, &cs[b]))).unwrap_or(0);
         self.t_contact = Some(best);
         best
     }
@@ -424,9 +422,11 @@ impl Expert {
         let lo = DVec2::new(EE_LIMITS_LO[0], EE_LIMITS_LO[1]);
         let hi = DVec2::new(EE_LIMITS_HI[0], EE_LIMITS_HI[1]);
         // If the fingers are inside an obstacle's margin (just after a push), step out first.
-        if let Some(r) = obs.iter().filter(|r| r.dist_point(from) < infl * 0.9).min_by(|a, b| {
-            a.dist_point(from).total_cmp(&b.dist_point(from))
-        }) {
+        if let Some(r) = obs
+            .iter()
+            .filter(|r| r.dist_point(from) < infl * 0.9)
+            .min_by(|a, b| a.dist_point(from).total_cmp(&b.dist_point(from)))
+        {
             let l = r.to_local(from);
             let q = l.abs() - r.half;
             let out = if q.x > q.y {
@@ -471,13 +471,10 @@ impl Expert {
         let mut prev = vec![usize::MAX; k];
         let mut seen = vec![false; k];
         dist[0] = 0.0;
-        loop {
-            let Some(u) = (0..k)
-                .filter(|&i| !seen[i] && dist[i].is_finite())
-                .min_by(|&a, &b| dist[a].total_cmp(&dist[b]))
-            else {
-                break;
-            };
+        while let Some(u) = (0..k)
+            .filter(|&i| !seen[i] && dist[i].is_finite())
+            .min_by(|&a, &b| dist[a].total_cmp(&dist[b]))
+        {
             if u == 1 {
                 break;
             }
@@ -531,7 +528,10 @@ mod tests {
         for a in [-10.0, -3.2, -1.0, 0.0, 3.2, 7.0] {
             let w = wrap(a);
             assert!(w > -std::f64::consts::PI - 1e-12 && w <= std::f64::consts::PI + 1e-12);
-            assert!(((w - a) / std::f64::consts::TAU).fract().abs() < 1e-9 || ((w - a) / std::f64::consts::TAU).fract().abs() > 1.0 - 1e-9);
+            assert!(
+                ((w - a) / std::f64::consts::TAU).fract().abs() < 1e-9
+                    || ((w - a) / std::f64::consts::TAU).fract().abs() > 1.0 - 1e-9
+            );
         }
     }
 }

@@ -48,15 +48,15 @@ pub const EE_LIMITS_HI: [f64; 3] = [0.2675, 0.3175, 1.060];
 
 /// The object colour palette (`object_colors`), RGB in [0, 1]. Object j gets `PALETTE[j % num_colors]`.
 pub const PALETTE: [[f32; 3]; 9] = [
-    [0.6, 0.1, 0.0],   // red
-    [0.0, 0.6, 0.1],   // green
-    [0.0, 0.1, 0.8],   // blue
-    [0.7, 0.7, 0.0],   // yellow
-    [0.5, 0.0, 0.5],   // purple
-    [0.0, 0.9, 0.9],   // cyan
-    [1.0, 0.4, 0.7],   // pink
+    [0.6, 0.1, 0.0],    // red
+    [0.0, 0.6, 0.1],    // green
+    [0.0, 0.1, 0.8],    // blue
+    [0.7, 0.7, 0.0],    // yellow
+    [0.5, 0.0, 0.5],    // purple
+    [0.0, 0.9, 0.9],    // cyan
+    [1.0, 0.4, 0.7],    // pink
     [0.55, 0.27, 0.07], // brown
-    [1.0, 0.55, 0.0],  // orange
+    [1.0, 0.55, 0.0],   // orange
 ];
 /// Names of the palette colours.
 pub const PALETTE_NAMES: [&str; 9] =

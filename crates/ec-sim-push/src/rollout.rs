@@ -4,12 +4,12 @@ use crate::batch::PushBatch;
 use crate::config::PushEnvConfig;
 use crate::expert::{Expert, ExpertParams};
 use crate::random::RandomPolicy;
+use anyhow::Context;
 use ec_data::dataset::{DatasetSpec, DatasetWriter, EpisodeRecord, FieldData, FieldSpec};
 use ec_data::env::{BatchEnv, EnvError};
 use ec_data::metrics::EpisodeMetrics;
 use ec_data::seeds::{SeedDomain, episode_seed};
 use serde::{Deserialize, Serialize};
-use anyhow::Context;
 use std::path::Path;
 
 /// Which policy drives the episodes.
