@@ -30,6 +30,7 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
             .iter()
             .map(|p| format!("({:.3},{:.3},{:.3} y{:.2})", p.pos[0], p.pos[1], p.pos[2], p.yaw))
             .collect();
+        print!("cur {:?} ", ex.current());
         println!(
             "t{t:3} ee ({:.3},{:.3},{:.3}) a ({:.2},{:.2},{:.2}) {}",
             e.x,

@@ -206,6 +206,11 @@ impl Expert {
         }
     }
 
+    /// The object being pushed now, if any.
+    pub fn current(&self) -> Option<usize> {
+        self.current
+    }
+
     /// The order in which this episode's objects are pushed.
     pub fn order(&self) -> &[usize] {
         &self.order
@@ -298,7 +303,7 @@ impl Expert {
         };
         let c = contacts[pick];
         let push_len = match task {
-            Task::PushCube => err[j].min(self.params.max_push),
+            Task::PushCube => (err[j] + 0.005).min(self.params.max_push),
             Task::PushT => {
                 // Roughly the arc length at the lever arm, at least a small nudge.
                 (err[j] * 0.05).clamp(0.008, self.params.max_push * 0.6)
@@ -314,7 +319,10 @@ impl Expert {
             && along < 0.03
             && lateral < self.params.lateral_tol
         {
-            c.at + c.dir * push_len
+            // Push from where the fingers are (the contact estimate is conservative), while
+            // steering back onto the line through the contact.
+            let lateral_offset = rel - c.dir * along;
+            ee + c.dir * push_len - lateral_offset
         } else {
             let staging = c.at - c.dir * self.params.staging;
             self.next_waypoint(ee, staging, &obstacles)
