@@ -215,14 +215,32 @@ impl PushEnv {
             }
             self.colors = pool[..self.cfg.num_objects].to_vec();
         }
-        // Goal: place the goal objects, settle for one sim step, pull the arm back twice.
-        let goal_layout = self.sample_layout(&mut rng)?;
+        // Goal: place the goal objects, settle for one sim step, pull the arm back twice. A
+        // layout whose objects lie in the arm's way back is redrawn (deviation: the original
+        // keeps it, with the object swept towards, often off, the table edge).
         let placed = self.cfg.num_goal_objects();
-        self.build_world(&goal_layout, placed);
-        for _ in 0..2 {
-            self.step(&[-1.0, 0.0, 0.0])?;
-        }
-        let poses = self.object_poses();
+        let mut attempts = 0;
+        let poses = loop {
+            let goal_layout = self.sample_layout(&mut rng)?;
+            self.build_world(&goal_layout, placed);
+            for _ in 0..2 {
+                self.step(&[-1.0, 0.0, 0.0])?;
+            }
+            let poses = self.object_poses();
+            let undisturbed = goal_layout[..placed]
+                .iter()
+                .zip(&poses)
+                .all(|(&(x, y, _), p)| (p.pos[0] - x).hypot(p.pos[1] - y) < GOAL_SETTLE_TOLERANCE);
+            if undisturbed {
+                break poses;
+            }
+            attempts += 1;
+            if attempts >= SAMPLE_ROUNDS {
+                return Err(EnvError::Config(format!(
+                    "no goal layout in {SAMPLE_ROUNDS} tries left the arm's way back clear"
+                )));
+            }
+        };
         self.goal = GoalSnapshot {
             objects: (0..self.cfg.num_objects).map(|j| (j < placed).then(|| poses[j])).collect(),
             ee_pos: self.ee_pos.to_array(),

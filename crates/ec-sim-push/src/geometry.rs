@@ -68,3 +68,6 @@ pub const RAND_COLOR_POOL: usize = 6;
 pub const CUBE_SUCCESS_DIST: f64 = 0.04;
 /// Per-object success threshold for T-blocks (radians).
 pub const T_SUCCESS_ORI: f64 = 0.3;
+
+/// A goal layout is redrawn if pulling the arm back moved an object farther than this (metres).
+pub const GOAL_SETTLE_TOLERANCE: f64 = 0.005;
