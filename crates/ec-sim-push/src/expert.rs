@@ -150,6 +150,16 @@ fn wrap(a: f64) -> f64 {
     if r <= -std::f64::consts::PI { r + t } else { r }
 }
 
+/// Distance of the stem tip from the T-block origin (metres).
+const STEM_TIP: f64 = 0.075;
+/// How much of the stem the fingers overlap when turning a T-block (metres).
+const TIP_OVERLAP: f64 = 0.012;
+
+/// The centre of mass of a T-block (1.38 cm along the stem from the bar centre).
+fn t_com(t: &ObjectPose) -> DVec2 {
+    xy(t) + DVec2::new(t.yaw.cos(), t.yaw.sin()) * 0.0138
+}
+
 /// The rectangles that make up object `pose` of `task`.
 fn object_rects(task: Task, pose: &ObjectPose) -> Vec<Rect> {
     let c = xy(pose);
@@ -177,6 +187,8 @@ pub struct Expert {
     current: Option<usize>,
     /// Which T contact is in use (index into the candidates), kept while it stays valid.
     t_contact: Option<usize>,
+    /// A T-block near the table edge is first pushed back towards the centre.
+    recentering: bool,
     /// Finger footprint half extents in world xy (axis-aligned, the orientation is held).
     pusher_half: DVec2,
 }
@@ -202,6 +214,7 @@ impl Expert {
             done: vec![false; n],
             current: None,
             t_contact: None,
+            recentering: false,
             pusher_half: DVec2::new(f[0], f[1]),
         }
     }
@@ -254,6 +267,7 @@ impl Expert {
         {
             self.current = None;
             self.t_contact = None;
+            self.recentering = false;
         }
         if self.current.is_none() && task == Task::PushCube {
             // The first object in the episode's order whose way to its goal is clear; if none
@@ -295,15 +309,32 @@ impl Expert {
                 }
                 vec![self.cube_contact(&poses[j], &target)]
             }
-            Task::PushT => self.t_contacts(&poses[j], &goal),
+            Task::PushT => {
+                let com = t_com(&poses[j]);
+                let out = (com.x.abs() / 0.13).max(com.y.abs() / 0.17);
+                let back_in = (com.x.abs() / 0.08).max(com.y.abs() / 0.11);
+                if out > 1.0 {
+                    self.recentering = true;
+                } else if back_in < 1.0 {
+                    self.recentering = false;
+                }
+                if self.recentering {
+                    vec![self.t_recenter_contact(&poses[j])]
+                } else {
+                    self.t_contacts(&poses[j], &goal)
+                }
+            }
         };
         let pick = match task {
-            Task::PushCube => 0,
-            Task::PushT => self.pick_t_contact(&contacts, &poses[j], ee, &obstacles),
+            Task::PushT if !self.recentering => {
+                self.pick_t_contact(&contacts, &poses[j], ee, &obstacles)
+            }
+            _ => 0,
         };
         let c = contacts[pick];
         let push_len = match task {
             Task::PushCube => (err[j] + 0.005).min(self.params.max_push),
+            Task::PushT if self.recentering => 0.04,
             Task::PushT => {
                 // Roughly the arc length at the lever arm, at least a small nudge.
                 (err[j] * 0.05).clamp(0.008, self.params.max_push * 0.6)
@@ -379,22 +410,46 @@ impl Expert {
         // (surface point, push direction) in the body frame, for a counter-clockwise turn; the
         // clockwise ones are mirrored across the stem axis.
         let body = [
-            ((0.062, -0.010 * s), (0.0, s)),    // stem side, pushed sideways
+            ((0.062, -0.010 * s), (0.0, s)),    // stem side, pushed sideways (moved below)
             ((-0.015, -0.035 * s), (1.0, 0.0)), // bar back, pushed forward
             ((0.015, 0.035 * s), (-1.0, 0.0)),  // bar front, pushed back
         ];
-        body.iter()
+        let mut cs: Vec<Contact> = body
+            .iter()
             .map(|&((px, py), (dx, dy))| {
                 let dir = wdir(dx, dy);
                 Contact { at: world(px, py) - dir * (self.support(dir) + 0.002), dir }
             })
-            .collect()
+            .collect();
+        // The fingers' flat face along the stem would make a line contact that resists turning
+        // (a stable push); overlap only the last centimetre of the stem, so the contact acts
+        // like a point near the tip.
+        let along = STEM_TIP - TIP_OVERLAP + self.support(u);
+        let side = (cs[0].at - c).dot(n);
+        cs[0].at = c + u * along + n * side;
+        cs
+    }
+
+    /// A push of T-block `t` towards the table centre, on its farthest point from the centre.
+    fn t_recenter_contact(&self, t: &ObjectPose) -> Contact {
+        let com = t_com(t);
+        let dir = (-com).try_normalize().unwrap_or(DVec2::X);
+        // The block's extent behind its centre of mass along the push direction.
+        let extent = object_rects(Task::PushT, t)
+            .iter()
+            .flat_map(|r| {
+                [(1.0, 1.0), (1.0, -1.0), (-1.0, 1.0), (-1.0, -1.0)]
+                    .map(|(sx, sy)| r.to_world(DVec2::new(sx * r.half.x, sy * r.half.y)))
+            })
+            .map(|p| (p - com).dot(-dir))
+            .fold(0.0, f64::max);
+        Contact { at: com - dir * (extent + self.support(dir) + 0.002), dir }
     }
 
     fn pick_t_contact(&mut self, cs: &[Contact], t: &ObjectPose, ee: DVec2, obs: &[Rect]) -> usize {
         let lo = DVec2::new(EE_LIMITS_LO[0], EE_LIMITS_LO[1]);
         let hi = DVec2::new(EE_LIMITS_HI[0], EE_LIMITS_HI[1]);
-        let com = xy(t) + DVec2::new(t.yaw.cos(), t.yaw.sin()) * 0.0138;
+        let com = t_com(t);
         let infl = self.inflation() - 0.004;
         let cost = |i: usize, c: &Contact| -> f64 {
             let staging = c.at - c.dir * self.params.staging;
@@ -407,10 +462,11 @@ impl Expert {
             }
             // Prefer pushes that move the block towards the table centre, more so near edges.
             let edge = (com.x.abs() / 0.15).max(com.y.abs() / 0.2);
-            k += c.dir.dot(com.normalize_or_zero()) * (0.3 + edge);
-            // The stem side has the longest lever arm: it turns the block most per push.
+            k += c.dir.dot(com.normalize_or_zero()) * 0.3 * edge;
+            // The stem side is the only contact that reliably turns the block: the fingers'
+            // flat face pressed on the bar makes a stable push that mostly translates it.
             if i != 0 {
-                k += 0.25;
+                k += 3.0;
             }
             k += ee.distance(staging) * 2.0;
             if self.t_contact == Some(i) {
