@@ -82,6 +82,21 @@ impl Rect {
         self.center + self.axis * l.x + self.axis.perp() * l.y
     }
 
+    /// Unit direction leaving the rectangle from `p`: from its nearest point, or through the
+    /// nearest face when `p` is inside.
+    fn away_from(self, p: DVec2) -> DVec2 {
+        let l = self.to_local(p);
+        let q = l.abs() - self.half;
+        let local = if q.x > 0.0 || q.y > 0.0 {
+            l - l.clamp(-self.half, self.half)
+        } else if q.x > q.y {
+            DVec2::new(l.x.signum(), 0.0)
+        } else {
+            DVec2::new(0.0, l.y.signum())
+        };
+        (self.axis * local.x + self.axis.perp() * local.y).normalize_or_zero()
+    }
+
     /// Distance from a point to the rectangle (0 inside).
     fn dist_point(&self, p: DVec2) -> f64 {
         let l = self.to_local(p);
@@ -150,6 +165,11 @@ fn wrap(a: f64) -> f64 {
     if r <= -std::f64::consts::PI { r + t } else { r }
 }
 
+/// Steps without leaving a small disc that count as a livelock of the planner.
+const LIVELOCK_STEPS: usize = 6;
+/// Radius of that disc (metres).
+const LIVELOCK_RADIUS: f64 = 0.02;
+
 /// Distance of the stem tip from the T-block origin (metres).
 const STEM_TIP: f64 = 0.075;
 /// How much of the stem the fingers overlap when turning a T-block (metres).
@@ -189,6 +209,10 @@ pub struct Expert {
     t_contact: Option<usize>,
     /// A T-block near the table edge is first pushed back towards the centre.
     recentering: bool,
+    /// Recent end-effector positions, to detect a planner livelock (wedged between objects).
+    recent: std::collections::VecDeque<DVec2>,
+    /// Steps left of going straight to the staging point after a livelock.
+    straight_steps: usize,
     /// Finger footprint half extents in world xy (axis-aligned, the orientation is held).
     pusher_half: DVec2,
 }
@@ -215,6 +239,8 @@ impl Expert {
             current: None,
             t_contact: None,
             recentering: false,
+            recent: std::collections::VecDeque::with_capacity(LIVELOCK_STEPS),
+            straight_steps: 0,
             pusher_half: DVec2::new(f[0], f[1]),
         }
     }
@@ -356,8 +382,26 @@ impl Expert {
             ee + c.dir * push_len - lateral_offset
         } else {
             let staging = c.at - c.dir * self.params.staging;
-            self.next_waypoint(ee, staging, &obstacles)
+            if self.recent.len() == LIVELOCK_STEPS
+                && self.recent.iter().all(|p| p.distance(ee) < LIVELOCK_RADIUS)
+            {
+                // Wedged between objects, the planner's moves cancel out: hop towards the
+                // staging point for a couple of steps, accepting contact.
+                self.straight_steps = 2;
+                self.recent.clear();
+            }
+            if self.straight_steps > 0 {
+                self.straight_steps -= 1;
+                // Leave the spot: a short hop straight towards the staging point.
+                ee + (staging - ee).clamp_length_max(0.04)
+            } else {
+                self.next_waypoint(ee, staging, &obstacles)
+            }
         };
+        if self.recent.len() == LIVELOCK_STEPS {
+            self.recent.pop_front();
+        }
+        self.recent.push_back(ee);
         self.action_towards(ee3, target)
     }
 
@@ -485,24 +529,23 @@ impl Expert {
         let infl = self.inflation();
         let lo = DVec2::new(EE_LIMITS_LO[0], EE_LIMITS_LO[1]);
         let hi = DVec2::new(EE_LIMITS_HI[0], EE_LIMITS_HI[1]);
-        // If the fingers are inside an obstacle's margin (just after a push), step out first.
-        if let Some(r) = obs
-            .iter()
-            .filter(|r| r.dist_point(from) < infl * 0.9)
-            .min_by(|a, b| a.dist_point(from).total_cmp(&b.dist_point(from)))
-        {
-            let l = r.to_local(from);
-            let q = l.abs() - r.half;
-            let out = if q.x > q.y {
-                DVec2::new(l.x.signum(), 0.0)
-            } else {
-                DVec2::new(0.0, l.y.signum())
-            };
-            let out_w = r.axis * out.x + r.axis.perp() * out.y;
+        // If the fingers are inside obstacle margins (just after a push), step out first, away
+        // from every obstacle whose margin they are in (one at a time would livelock between two).
+        let inside: Vec<&Rect> = obs.iter().filter(|r| r.dist_point(from) < infl * 0.9).collect();
+        if !inside.is_empty() {
+            let mut away = DVec2::ZERO;
+            let mut depth: f64 = 0.0;
+            for r in &inside {
+                let d = r.dist_point(from);
+                depth = depth.max(infl - d);
+                away += r.away_from(from) * (infl - d);
+            }
+            let away = away.try_normalize().unwrap_or_else(|| inside[0].away_from(from));
             let toward = (to - from).normalize_or_zero();
-            // Leave sideways-towards the target when possible.
-            let dir = (out_w + toward * 0.5).normalize_or_zero();
-            return from + dir * (infl - r.dist_point(from) + 0.01).max(0.01);
+            // Leave sideways-towards the target when possible, never back into an obstacle.
+            let toward = if toward.dot(away) < -0.3 { DVec2::ZERO } else { toward };
+            let dir = (away + toward * 0.5).normalize_or_zero();
+            return from + dir * (depth + 0.01).max(0.01);
         }
         let clear = |a: DVec2, b: DVec2| obs.iter().all(|r| r.dist_segment(a, b) >= infl - 0.002);
         if clear(from, to) {
