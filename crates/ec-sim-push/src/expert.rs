@@ -165,10 +165,8 @@ fn wrap(a: f64) -> f64 {
     if r <= -std::f64::consts::PI { r + t } else { r }
 }
 
-/// Steps without leaving a small disc that count as a livelock of the planner.
-const LIVELOCK_STEPS: usize = 6;
-/// Radius of that disc (metres).
-const LIVELOCK_RADIUS: f64 = 0.02;
+/// Steps in which no object moves that count as a livelock of the planner.
+const LIVELOCK_STEPS: usize = 8;
 
 /// Distance of the stem tip from the T-block origin (metres).
 const STEM_TIP: f64 = 0.075;
@@ -209,10 +207,10 @@ pub struct Expert {
     t_contact: Option<usize>,
     /// A T-block near the table edge is first pushed back towards the centre.
     recentering: bool,
-    /// Recent end-effector positions, to detect a planner livelock (wedged between objects).
-    recent: std::collections::VecDeque<DVec2>,
-    /// Steps left of going straight to the staging point after a livelock.
-    straight_steps: usize,
+    /// Object poses at the last step where any object moved, and how many steps ago that was:
+    /// a planner that moves nothing for long is in a livelock (e.g. wedged between objects).
+    last_poses: Vec<ObjectPose>,
+    idle_steps: usize,
     /// Finger footprint half extents in world xy (axis-aligned, the orientation is held).
     pusher_half: DVec2,
 }
@@ -239,8 +237,8 @@ impl Expert {
             current: None,
             t_contact: None,
             recentering: false,
-            recent: std::collections::VecDeque::with_capacity(LIVELOCK_STEPS),
-            straight_steps: 0,
+            last_poses: env.object_poses(),
+            idle_steps: 0,
             pusher_half: DVec2::new(f[0], f[1]),
         }
     }
@@ -277,6 +275,27 @@ impl Expert {
                 }
             })
             .collect();
+        let moved = poses.iter().zip(&self.last_poses).any(|(a, b)| {
+            (xy(a) - xy(b)).length() > 0.003 || angle_distance(a.yaw, b.yaw) > 0.02
+        });
+        if moved {
+            self.last_poses = poses.clone();
+            self.idle_steps = 0;
+        } else {
+            self.idle_steps += 1;
+        }
+        if self.idle_steps > LIVELOCK_STEPS
+            && let Some(c) = self.current
+        {
+            // Nothing has moved for a while: give up on this object for now (it goes to the
+            // back of the order) and try the next one.
+            self.order.retain(|&j| j != c);
+            self.order.push(c);
+            self.current = None;
+            self.t_contact = None;
+            self.recentering = false;
+            self.idle_steps = 0;
+        }
         let (done_tol, redo_tol) = match task {
             Task::PushCube => (self.params.cube_done, self.params.cube_redo),
             Task::PushT => (self.params.t_done, self.params.t_redo),
@@ -363,7 +382,7 @@ impl Expert {
             Task::PushT if self.recentering => 0.04,
             Task::PushT => {
                 // Roughly the arc length at the lever arm, at least a small nudge.
-                (err[j] * 0.05).clamp(0.008, self.params.max_push * 0.6)
+                (err[j] * 0.06).clamp(0.008, self.params.max_push)
             }
         };
         // At the contact: behind it along the push direction, laterally aligned.
@@ -382,26 +401,8 @@ impl Expert {
             ee + c.dir * push_len - lateral_offset
         } else {
             let staging = c.at - c.dir * self.params.staging;
-            if self.recent.len() == LIVELOCK_STEPS
-                && self.recent.iter().all(|p| p.distance(ee) < LIVELOCK_RADIUS)
-            {
-                // Wedged between objects, the planner's moves cancel out: hop towards the
-                // staging point for a couple of steps, accepting contact.
-                self.straight_steps = 2;
-                self.recent.clear();
-            }
-            if self.straight_steps > 0 {
-                self.straight_steps -= 1;
-                // Leave the spot: a short hop straight towards the staging point.
-                ee + (staging - ee).clamp_length_max(0.04)
-            } else {
-                self.next_waypoint(ee, staging, &obstacles)
-            }
+            self.next_waypoint(ee, staging, &obstacles)
         };
-        if self.recent.len() == LIVELOCK_STEPS {
-            self.recent.pop_front();
-        }
-        self.recent.push_back(ee);
         self.action_towards(ee3, target)
     }
 
