@@ -1,6 +1,7 @@
 //! Prints one expert episode step by step (for debugging the experts).
 //!
-//! `cargo run -p ec-sim-push --example trace -- push-cube 2 5` runs evaluation episode 5 with 2 cubes.
+//! `cargo run -p ec-sim-push --example trace -- push-cube 2 5 [BASE_SEED]` runs evaluation episode 5
+//! (of the evaluation stream with that base seed, default 0) with 2 cubes.
 
 use ec_data::seeds::SeedDomain;
 use ec_sim_push::expert::{Expert, ExpertParams};
@@ -12,8 +13,9 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     let task = Task::from_name(args.get(1).map(String::as_str).unwrap_or("push-cube"))?;
     let n: usize = args.get(2).map(|s| s.parse()).transpose()?.unwrap_or(1);
     let idx: usize = args.get(3).map(|s| s.parse()).transpose()?.unwrap_or(0);
+    let base: u64 = args.get(4).map(|s| s.parse()).transpose()?.unwrap_or(0);
     let cfg = PushEnvConfig::new(task, n);
-    let seed = seeds_for(SeedDomain::Eval, 0, idx + 1)[idx];
+    let seed = seeds_for(SeedDomain::Eval, base, idx + 1)[idx];
     let mut env = PushEnv::new(cfg.clone())?;
     env.reset(seed)?;
     let mut ex = Expert::new(&env, seed, ExpertParams::default());

@@ -53,7 +53,7 @@ impl Default for ExpertParams {
             cube_done: 0.018,
             cube_redo: 0.03,
             t_done: 0.05,
-            t_redo: 0.15,
+            t_redo: 0.25,
             max_push: 0.05,
             clearance: 0.008,
             staging: 0.035,
@@ -275,9 +275,10 @@ impl Expert {
                 }
             })
             .collect();
-        let moved = poses.iter().zip(&self.last_poses).any(|(a, b)| {
-            (xy(a) - xy(b)).length() > 0.003 || angle_distance(a.yaw, b.yaw) > 0.02
-        });
+        let moved = poses
+            .iter()
+            .zip(&self.last_poses)
+            .any(|(a, b)| (xy(a) - xy(b)).length() > 0.003 || angle_distance(a.yaw, b.yaw) > 0.02);
         if moved {
             self.last_poses = poses.clone();
             self.idle_steps = 0;
@@ -357,7 +358,7 @@ impl Expert {
             Task::PushT => {
                 let com = t_com(&poses[j]);
                 let out = (com.x.abs() / 0.13).max(com.y.abs() / 0.17);
-                let back_in = (com.x.abs() / 0.08).max(com.y.abs() / 0.11);
+                let back_in = (com.x.abs() / 0.11).max(com.y.abs() / 0.15);
                 if out > 1.0 {
                     self.recentering = true;
                 } else if back_in < 1.0 {
@@ -455,9 +456,9 @@ impl Expert {
         // (surface point, push direction) in the body frame, for a counter-clockwise turn; the
         // clockwise ones are mirrored across the stem axis.
         let body = [
-            ((0.062, -0.010 * s), (0.0, s)),    // stem side, pushed sideways (moved below)
+            ((0.062, -0.010 * s), (0.0, s)), // stem side, pushed sideways (moved below)
             ((-0.015, -0.035 * s), (1.0, 0.0)), // bar back, pushed forward
-            ((0.015, 0.035 * s), (-1.0, 0.0)),  // bar front, pushed back
+            ((0.015, 0.035 * s), (-1.0, 0.0)), // bar front, pushed back
         ];
         let mut cs: Vec<Contact> = body
             .iter()
@@ -598,15 +599,47 @@ impl Expert {
                 }
             }
         }
-        if prev[1] == usize::MAX {
-            // No clear path (the staging point is boxed in): go straight and accept contact.
-            return to;
+        // Without a clear path (the staging point is boxed in), head for the reachable point
+        // nearest to it; only if there is none, go straight and accept contact.
+        let end = if prev[1] != usize::MAX {
+            1
+        } else {
+            match (2..k)
+                .filter(|&i| prev[i] != usize::MAX)
+                .min_by(|&a, &b| nodes[a].distance(to).total_cmp(&nodes[b].distance(to)))
+            {
+                Some(i) if nodes[i].distance(to) < from.distance(to) - 0.01 => i,
+                _ => return to,
+            }
+        };
+        // Follow the path: aim at the farthest point along it, within one action's reach, that
+        // is still in straight view (so short segments do not slow the arm down).
+        let mut path = vec![end];
+        while prev[*path.last().unwrap_or(&0)] != 0 {
+            let v = *path.last().unwrap_or(&0);
+            path.push(prev[v]);
         }
-        let mut v = 1;
-        while prev[v] != 0 {
-            v = prev[v];
+        path.reverse(); // first waypoint .. goal
+        let reach = 0.1;
+        let mut carrot = nodes[path[0]];
+        let mut walked = from.distance(carrot);
+        let mut prev_pt = carrot;
+        for &v in &path[1..] {
+            let seg = nodes[v] - prev_pt;
+            let len = seg.length();
+            let p = if walked + len > reach {
+                prev_pt + seg * ((reach - walked).max(0.0) / len.max(1e-9))
+            } else {
+                nodes[v]
+            };
+            if walked >= reach || !clear(from, p) {
+                break;
+            }
+            carrot = p;
+            walked += len;
+            prev_pt = nodes[v];
         }
-        nodes[v]
+        carrot
     }
 }
 
