@@ -759,6 +759,37 @@ mod tests {
     }
 
     #[test]
+    fn goal_layouts_are_not_disturbed_by_the_pull_back() {
+        // Regression: objects in the arm's way back were swept to (or off) the table edge.
+        let mut env = cube_env(3);
+        for seed in 0..30 {
+            env.reset(seed).expect("reset");
+            for j in 0..3 {
+                let g = env.goal_pose(j);
+                assert!(g.pos[0].abs() <= 0.16 && g.pos[1].abs() <= 0.21, "seed {seed}: {g:?}");
+                assert!((g.pos[2] - OBJECT_SPAWN_Z as f64).abs() < 0.005, "seed {seed}: {g:?}");
+            }
+        }
+    }
+
+    #[test]
+    fn random_colours_are_distinct_and_vary() {
+        let mut cfg = PushEnvConfig::new(Task::PushCube, 3);
+        cfg.rand_color = true;
+        let mut env = PushEnv::new(cfg).expect("env");
+        let mut seen = std::collections::HashSet::new();
+        for seed in 0..10 {
+            env.reset(seed).expect("reset");
+            let c = env.colors().to_vec();
+            let distinct: std::collections::HashSet<_> = c.iter().collect();
+            assert_eq!(distinct.len(), 3, "{c:?}");
+            assert!(c.iter().all(|&k| k < RAND_COLOR_POOL));
+            seen.insert(c);
+        }
+        assert!(seen.len() > 3);
+    }
+
+    #[test]
     fn entity_state_layout() {
         let mut env = PushEnv::new(PushEnvConfig::new(Task::PushT, 2)).expect("env");
         env.reset(1).expect("reset");

@@ -664,6 +664,49 @@ mod tests {
         assert!((r.dist_point(DVec2::new(0.15, 0.0)) - 0.1).abs() < 1e-12);
     }
 
+    fn run_expert(
+        task: Task,
+        n: usize,
+        seed: u64,
+    ) -> (ec_data::metrics::EpisodeMetrics, Vec<usize>) {
+        let cfg = crate::PushEnvConfig::new(task, n);
+        let mut env = PushEnv::new(cfg.clone()).expect("env");
+        env.reset(seed).expect("reset");
+        let mut ex = Expert::new(&env, seed, ExpertParams::default());
+        let order = ex.order().to_vec();
+        for _ in 0..cfg.episode_len {
+            let a = ex.act(&env);
+            assert!(a.iter().all(|v| v.is_finite() && v.abs() <= 1.0), "{a:?}");
+            env.step(&a).expect("step");
+        }
+        (env.metrics(), order)
+    }
+
+    #[test]
+    fn expert_solves_single_cube_episodes() {
+        for seed in 0..4 {
+            let (m, _) = run_expert(Task::PushCube, 1, seed);
+            assert!(m.success, "seed {seed}: {m:?}");
+        }
+    }
+
+    #[test]
+    fn expert_turns_a_t_block_to_its_goal() {
+        let (m, _) = run_expert(Task::PushT, 1, 1);
+        assert!(m.avg_ori_dist.expect("T") < 0.3, "{m:?}");
+    }
+
+    #[test]
+    fn object_order_is_random_per_episode() {
+        let orders: std::collections::HashSet<Vec<usize>> = (0..12)
+            .map(|seed| {
+                let env = PushEnv::new(crate::PushEnvConfig::new(Task::PushCube, 3)).expect("env");
+                Expert::new(&env, seed, ExpertParams::default()).order().to_vec()
+            })
+            .collect();
+        assert!(orders.len() >= 4, "orders {orders:?}");
+    }
+
     #[test]
     fn wrap_stays_in_range() {
         for a in [-10.0, -3.2, -1.0, 0.0, 3.2, 7.0] {

@@ -9,6 +9,7 @@ use ec_data::dataset::{DatasetSpec, DatasetWriter, EpisodeRecord, FieldData, Fie
 use ec_data::env::{BatchEnv, EnvError};
 use ec_data::metrics::EpisodeMetrics;
 use ec_data::seeds::{SeedDomain, episode_seed};
+use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 use std::path::Path;
 
@@ -132,19 +133,25 @@ pub fn run_episodes(
             .collect();
         let mut actions = vec![0f32; chunk.len() * 3];
         for _ in 0..t_len {
-            for (i, e) in envs.envs().iter().enumerate() {
-                let a = match &mut policies[i] {
-                    Policy::Expert(x) => x.act(e),
-                    Policy::Random(r) => r.act(),
-                };
-                actions[i * 3..i * 3 + 3].copy_from_slice(&a);
-                let r = &mut recs[i];
-                r.actions.extend_from_slice(&a);
-                r.states.extend(e.entity_state());
-                r.ee_pos.extend(e.ee_pos().to_array().map(|v| v as f32));
-                r.object_poses.extend(e.object_poses().iter().flat_map(pose7));
-                r.arm_q.extend(e.arm_q().map(|v| v as f32));
-            }
+            // Policies and recording run in parallel too: the expert's planning costs about as
+            // much as a physics step.
+            envs.envs()
+                .par_iter()
+                .zip(policies.par_iter_mut())
+                .zip(recs.par_iter_mut())
+                .zip(actions.par_chunks_mut(3))
+                .for_each(|(((e, p), r), out)| {
+                    let a = match p {
+                        Policy::Expert(x) => x.act(e),
+                        Policy::Random(r) => r.act(),
+                    };
+                    out.copy_from_slice(&a);
+                    r.actions.extend_from_slice(&a);
+                    r.states.extend(e.entity_state());
+                    r.ee_pos.extend(e.ee_pos().to_array().map(|v| v as f32));
+                    r.object_poses.extend(e.object_poses().iter().flat_map(pose7));
+                    r.arm_q.extend(e.arm_q().map(|v| v as f32));
+                });
             envs.step(&actions)?;
         }
         for (r, m) in recs.iter_mut().zip(envs.metrics()) {
