@@ -9,8 +9,17 @@ use ec_sim_push::{PushEnvConfig, Task};
 fn collect(dir: &std::path::Path, task: Task, n: usize, episodes: usize) -> Vec<rollout::Recorded> {
     let mut cfg = PushEnvConfig::new(task, n);
     cfg.episode_len = 12;
-    rollout::collect_dataset(&cfg, PolicyKind::Expert, episodes, 3, 4, dir, |_| {})
-        .expect("collect");
+    rollout::collect_dataset(
+        &cfg,
+        PolicyKind::Expert,
+        episodes,
+        3,
+        4,
+        dir,
+        rollout::Existing::Refuse,
+        |_| {},
+    )
+    .expect("collect");
     let seeds = rollout::seeds_for(SeedDomain::Demos, 3, episodes);
     let mut recs = Vec::new();
     rollout::run_episodes(&cfg, PolicyKind::Expert, &seeds, 2, |r| {

@@ -4,7 +4,7 @@ use anyhow::{Context, Result, bail};
 use clap::{Args, ValueEnum};
 use ec_data::metrics::MetricsSummary;
 use ec_data::seeds::SeedDomain;
-use ec_sim_push::rollout::{self, PolicyKind};
+use ec_sim_push::rollout::{self, Existing, PolicyKind};
 use ec_sim_push::{PushEnvConfig, Task};
 use indicatif::{ProgressBar, ProgressStyle};
 use std::path::PathBuf;
@@ -88,6 +88,9 @@ pub struct CollectArgs {
     /// Output dataset directory.
     #[arg(long)]
     pub out: PathBuf,
+    /// Replace a dataset (or the leftovers of an unfinished collection) already at --out.
+    #[arg(long)]
+    pub overwrite: bool,
 }
 
 fn bar(len: usize, what: &str) -> ProgressBar {
@@ -123,11 +126,18 @@ pub fn collect(a: CollectArgs) -> Result<()> {
         &format!("collect {} {}×{}", policy.name(), cfg.task.name(), cfg.num_objects),
     );
     let t0 = Instant::now();
-    let summary =
-        rollout::collect_dataset(&cfg, policy, a.episodes, a.seed, a.batch, &a.out, |k| {
-            pb.set_position(k as u64)
-        })
-        .with_context(|| format!("collecting into {}", a.out.display()))?;
+    let existing = if a.overwrite { Existing::Overwrite } else { Existing::Refuse };
+    let summary = rollout::collect_dataset(
+        &cfg,
+        policy,
+        a.episodes,
+        a.seed,
+        a.batch,
+        &a.out,
+        existing,
+        |k| pb.set_position(k as u64),
+    )
+    .with_context(|| format!("collecting into {}", a.out.display()))?;
     pb.finish();
     let secs = t0.elapsed().as_secs_f64();
     let m = MetricsSummary::from_episodes(&summary.metrics).context("no episodes")?;

@@ -118,8 +118,17 @@ pub fn reproduce(a: ReproduceArgs) -> Result<()> {
             ok as f64 / ds.num_episodes() as f64
         } else {
             println!("demos {} × {n}: collecting {episodes} episodes", task.name());
-            let s =
-                rollout::collect_dataset(&cfg, PolicyKind::Expert, episodes, 0, 16, &dir, |_| {})?;
+            // An unfinished collection (killed mid-stage) is redone from scratch.
+            let s = rollout::collect_dataset(
+                &cfg,
+                PolicyKind::Expert,
+                episodes,
+                0,
+                16,
+                &dir,
+                rollout::Existing::Overwrite,
+                |_| {},
+            )?;
             MetricsSummary::from_episodes(&s.metrics).context("no episodes")?.success.mean
         };
         let seeds = rollout::seeds_for(SeedDomain::Eval, 0, p.eval_episodes);

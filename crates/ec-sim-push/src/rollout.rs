@@ -217,8 +217,18 @@ pub struct CollectSummary {
     pub metrics: Vec<EpisodeMetrics>,
 }
 
+/// How to treat an existing dataset at the output path.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Existing {
+    /// Refuse a directory that holds a dataset or the shards of an unfinished one.
+    Refuse,
+    /// Replace it (the shards of an unfinished collection are removed).
+    Overwrite,
+}
+
 /// Collects `episodes` episodes of `policy` into a dataset at `out`; `progress` is called with
 /// the number of finished episodes.
+#[allow(clippy::too_many_arguments)]
 pub fn collect_dataset(
     cfg: &PushEnvConfig,
     policy: PolicyKind,
@@ -226,6 +236,7 @@ pub fn collect_dataset(
     base_seed: u64,
     batch: usize,
     out: &Path,
+    existing: Existing,
     mut progress: impl FnMut(usize),
 ) -> anyhow::Result<CollectSummary> {
     let seeds = seeds_for(policy.seed_domain(), base_seed, episodes);
@@ -238,8 +249,11 @@ pub fn collect_dataset(
         fields: dataset_fields(cfg),
         extra: serde_json::Value::Null,
     };
-    let mut writer = DatasetWriter::create(out, spec)
-        .with_context(|| format!("creating dataset {}", out.display()))?;
+    let writer = match existing {
+        Existing::Refuse => DatasetWriter::create(out, spec),
+        Existing::Overwrite => DatasetWriter::overwrite(out, spec),
+    };
+    let mut writer = writer.with_context(|| format!("creating dataset {}", out.display()))?;
     let mut metrics = Vec::with_capacity(episodes);
     let mut write_err = None;
     run_episodes(cfg, policy, &seeds, batch, |rec| {
