@@ -17,12 +17,13 @@ fn collect(dir: &std::path::Path, task: Task, n: usize, episodes: usize) -> Vec<
         4,
         dir,
         rollout::Existing::Refuse,
+        None,
         |_| {},
     )
     .expect("collect");
     let seeds = rollout::seeds_for(SeedDomain::Demos, 3, episodes);
     let mut recs = Vec::new();
-    rollout::run_episodes(&cfg, PolicyKind::Expert, &seeds, 2, |r| {
+    rollout::run_episodes(&cfg, PolicyKind::Expert, &seeds, 2, None, |r| {
         recs.push(r);
         Ok(())
     })

@@ -76,7 +76,8 @@ pub struct CollectArgs {
     /// Which policy acts.
     #[arg(long, value_enum, default_value = "expert")]
     pub policy: PolicyName,
-    /// Render per-view images at this square resolution (needs ec-render).
+    /// Also render the two camera views (front, side) of every observation and of the goal at
+    /// this square resolution (128 in the paper, 64 for CPU presets).
     #[arg(long)]
     pub images: Option<u32>,
     /// Base seed; episode seeds are derived from it in the stream of the policy kind.
@@ -111,12 +112,13 @@ pub fn collect(a: CollectArgs) -> Result<()> {
     if a.episodes == 0 {
         bail!("--episodes must be ≥ 1");
     }
-    if let Some(res) = a.images {
-        bail!(
-            "--images {res}: the renderer (crate ec-render, issue 'ec-render') is not built yet; \
-             collect without --images for ground-truth datasets"
-        );
-    }
+    let mut renderer = match a.images {
+        Some(res) => Some(
+            ec_render::Renderer::new(ec_render::RendererOptions::paper(res))
+                .with_context(|| format!("--images {res}: creating the renderer"))?,
+        ),
+        None => None,
+    };
     let policy = match a.policy {
         PolicyName::Expert => PolicyKind::Expert,
         PolicyName::Random => PolicyKind::Random,
@@ -135,6 +137,7 @@ pub fn collect(a: CollectArgs) -> Result<()> {
         a.batch,
         &a.out,
         existing,
+        renderer.as_mut().map(|r| r as &mut dyn ec_render::SceneRenderer),
         |k| pb.set_position(k as u64),
     )
     .with_context(|| format!("collecting into {}", a.out.display()))?;
@@ -182,7 +185,7 @@ pub fn expert_eval(a: ExpertEvalArgs) -> Result<()> {
     }
     let mut metrics = Vec::with_capacity(a.episodes);
     let t0 = Instant::now();
-    rollout::run_episodes(&cfg, PolicyKind::Expert, &seeds, a.batch, |r| {
+    rollout::run_episodes(&cfg, PolicyKind::Expert, &seeds, a.batch, None, |r| {
         metrics.push(r.metrics);
         pb.set_position(metrics.len() as u64);
         Ok(())

@@ -1,11 +1,13 @@
 //! `cargo xtask <verb>`: the pipeline of the EC-Diffuser workspace.
 //!
 //! Verbs: `collect` (episode datasets), `expert-eval` (scripted-expert metrics), `bench`
-//! (throughput), `reproduce` (the whole pipeline; stages that are not built yet are listed).
+//! (throughput), `viz` (image grids and GIFs of a dataset), `reproduce` (the whole pipeline;
+//! stages that are not built yet are listed).
 
 mod bench;
 mod collect;
 mod reproduce;
+mod viz;
 
 use clap::{Parser, Subcommand};
 
@@ -26,6 +28,8 @@ enum Cmd {
     Bench(bench::BenchArgs),
     /// Run the whole pipeline on a preset and write the report.
     Reproduce(reproduce::ReproduceArgs),
+    /// Write image grids and GIF rollouts of a dataset's episodes.
+    Viz(viz::VizArgs),
 }
 
 fn main() -> anyhow::Result<()> {
@@ -35,5 +39,6 @@ fn main() -> anyhow::Result<()> {
         Cmd::ExpertEval(a) => collect::expert_eval(a),
         Cmd::Bench(a) => bench::bench(a),
         Cmd::Reproduce(a) => reproduce::reproduce(a),
+        Cmd::Viz(a) => viz::viz(a),
     }
 }

@@ -127,13 +127,14 @@ pub fn reproduce(a: ReproduceArgs) -> Result<()> {
                 16,
                 &dir,
                 rollout::Existing::Overwrite,
+                None,
                 |_| {},
             )?;
             MetricsSummary::from_episodes(&s.metrics).context("no episodes")?.success.mean
         };
         let seeds = rollout::seeds_for(SeedDomain::Eval, 0, p.eval_episodes);
         let mut metrics = Vec::new();
-        rollout::run_episodes(&cfg, PolicyKind::Expert, &seeds, 16, |r| {
+        rollout::run_episodes(&cfg, PolicyKind::Expert, &seeds, 16, None, |r| {
             metrics.push(r.metrics);
             Ok(())
         })?;

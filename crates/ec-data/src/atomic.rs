@@ -5,11 +5,15 @@
 use std::fs;
 use std::io::{self, Write};
 use std::path::{Path, PathBuf};
+use std::sync::atomic::{AtomicU64, Ordering};
 
-/// The temporary path used while `path` is being written (same directory, so rename is atomic).
+/// A fresh temporary path for writing `path` (same directory, so the rename is atomic; unique
+/// per process and per call, so concurrent writers of the same file never share one).
 pub fn temp_path(path: &Path) -> PathBuf {
+    static NEXT: AtomicU64 = AtomicU64::new(0);
     let name = path.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
-    path.with_file_name(format!(".{name}.{}.tmp", std::process::id()))
+    let k = NEXT.fetch_add(1, Ordering::Relaxed);
+    path.with_file_name(format!(".{name}.{}.{k}.tmp", std::process::id()))
 }
 
 /// Writes `bytes` to `path` atomically.
@@ -54,6 +58,26 @@ mod tests {
         let names: Vec<_> =
             fs::read_dir(dir.path()).expect("ls").map(|e| e.expect("entry").file_name()).collect();
         assert_eq!(names.len(), 1, "{names:?}");
+    }
+
+    #[test]
+    fn concurrent_writers_of_one_file_do_not_collide() {
+        // Regression: the temp name was per process only, so two threads writing the same file
+        // raced on one temp file and a rename failed.
+        let dir = tempfile::tempdir().expect("tempdir");
+        let p = dir.path().join("shared.bin");
+        std::thread::scope(|s| {
+            for k in 0..8u8 {
+                let p = &p;
+                s.spawn(move || {
+                    for _ in 0..20 {
+                        write_atomic(p, &[k; 4096]).expect("write");
+                    }
+                });
+            }
+        });
+        let b = fs::read(&p).expect("read");
+        assert!(b.len() == 4096 && b.iter().all(|&x| x == b[0]), "torn file");
     }
 
     #[test]

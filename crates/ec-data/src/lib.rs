@@ -5,6 +5,7 @@
 //!   atomically, validated on load, read as windows without loading everything into memory.
 //! - [`env`]: the batched-environment trait and the ground-truth entity layout.
 //! - [`metrics`]: the paper's evaluation metrics.
+//! - [`scene`]: the physics-independent scene description the renderer draws.
 //! - [`seeds`]: per-episode seeds in disjoint streams (demos, random images, evaluation).
 //! - [`atomic`]: temp-file-and-rename writes used by every artifact.
 
@@ -12,4 +13,5 @@ pub mod atomic;
 pub mod dataset;
 pub mod env;
 pub mod metrics;
+pub mod scene;
 pub mod seeds;

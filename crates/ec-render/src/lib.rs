@@ -1,8 +1,14 @@
-//! Headless multi-view renderer (skeleton).
+//! Headless multi-view renderer on wgpu.
 //!
-//! Planned (issue "ec-render"): a physics-independent scene description (boxes, T-blocks as
-//! compound boxes, the Panda's links and closed gripper), the two cameras of the original
-//! (front and side, vertical FOV 35°, up = +z), four directional lights plus ambient, 2×
-//! supersampling, batched rendering of many environments × views with one readback, RGB u8
-//! output in view order (front, side), on wgpu 30 (llvmpipe / lavapipe on CPU machines).
-//! Nothing is implemented yet: `cargo xtask collect --images` refuses to run until it is.
+//! - [`camera`]: named cameras (the original's front and side views) and their matrices.
+//! - [`renderer`]: batched rendering of [`ec_data::scene::Scene`]s, many environments × views
+//!   per submission with one readback, 2× supersampling, RGB u8 output.
+//! - [`io`]: images people look at: PNG, image grids, animated GIF rollouts.
+
+pub mod camera;
+pub mod io;
+pub mod renderer;
+
+pub use camera::Camera;
+pub use ec_data::scene::{Rgb, Scene, SceneBox, SceneRenderer};
+pub use renderer::{RenderError, Renderer, RendererOptions};

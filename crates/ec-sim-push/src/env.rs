@@ -185,6 +185,11 @@ impl PushEnv {
         self.arm_q
     }
 
+    /// The arm's kinematic model.
+    pub fn kinematics(&self) -> &PandaKinematics {
+        &self.kin
+    }
+
     /// World poses of every arm link, the hand and the grip site.
     pub fn arm_frames(&self) -> PandaFrames {
         self.kin.forward(&self.arm_q)

@@ -8,6 +8,7 @@
 //! - [`expert`]: scripted experts that push every object to its goal, in a random order.
 //! - [`random`]: the uniform random policy used for representation-learning images.
 //! - [`rollout`]: batched rollouts, expert evaluation and dataset collection.
+//! - [`scene`]: the scene description the renderer draws, for the state and the goal.
 
 pub mod batch;
 pub mod config;
@@ -17,6 +18,7 @@ pub mod geometry;
 pub mod panda;
 pub mod random;
 pub mod rollout;
+pub mod scene;
 
 pub use batch::PushBatch;
 pub use config::{PushEnvConfig, Task};

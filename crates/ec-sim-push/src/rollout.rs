@@ -8,6 +8,7 @@ use anyhow::Context;
 use ec_data::dataset::{DatasetSpec, DatasetWriter, EpisodeRecord, FieldData, FieldSpec};
 use ec_data::env::{BatchEnv, EnvError};
 use ec_data::metrics::EpisodeMetrics;
+use ec_data::scene::{Scene, SceneRenderer};
 use ec_data::seeds::{SeedDomain, episode_seed};
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
@@ -68,6 +69,10 @@ pub struct Recorded {
     pub goal_arm_q: Vec<f32>,
     /// `[N]` palette indices
     pub colors: Vec<f32>,
+    /// `[len, V, 3, R, R]` u8 camera images of each observation (empty without a renderer)
+    pub images: Vec<u8>,
+    /// `[V, 3, R, R]` u8 goal images (empty without a renderer)
+    pub goal_images: Vec<u8>,
     pub metrics: EpisodeMetrics,
 }
 
@@ -78,14 +83,19 @@ fn pose7(p: &crate::env::ObjectPose) -> [f32; 7] {
 }
 
 /// Runs `seeds.len()` episodes of `policy` in batches of `batch` environments, calling `on_episode`
-/// for every finished episode in seed order. Deterministic: results depend only on the seeds.
+/// for every finished episode in seed order. With a renderer, every observation and the goal
+/// are rendered too. Deterministic: results depend only on the seeds.
 pub fn run_episodes(
     cfg: &PushEnvConfig,
     policy: PolicyKind,
     seeds: &[u64],
     batch: usize,
+    mut renderer: Option<&mut dyn SceneRenderer>,
     mut on_episode: impl FnMut(Recorded) -> Result<(), EnvError>,
 ) -> Result<(), EnvError> {
+    let render = |r: &mut dyn SceneRenderer, scenes: &[Scene]| {
+        r.render(scenes).map_err(|e| EnvError::Other(format!("rendering failed: {e}")))
+    };
     let batch = batch.clamp(1, seeds.len().max(1));
     let mut envs = PushBatch::new(cfg, batch)?;
     let [k, f] = envs.entity_shape();
@@ -127,12 +137,30 @@ pub fn run_episodes(
                         .collect(),
                     goal_arm_q: g.arm_q.map(|v| v as f32).to_vec(),
                     colors: e.colors().iter().map(|&c| c as f32).collect(),
+                    images: Vec::new(),
+                    goal_images: Vec::new(),
                     metrics: e.metrics(),
                 }
             })
             .collect();
+        if let Some(r) = renderer.as_deref_mut() {
+            let scenes: Vec<Scene> = envs.envs().iter().map(|e| e.goal_scene()).collect();
+            let imgs = render(r, &scenes)?;
+            let per = imgs.len() / scenes.len();
+            for (rec, img) in recs.iter_mut().zip(imgs.chunks(per)) {
+                rec.goal_images = img.to_vec();
+            }
+        }
         let mut actions = vec![0f32; chunk.len() * 3];
         for _ in 0..t_len {
+            if let Some(r) = renderer.as_deref_mut() {
+                let scenes: Vec<Scene> = envs.envs().iter().map(|e| e.scene()).collect();
+                let imgs = render(r, &scenes)?;
+                let per = imgs.len() / scenes.len();
+                for (rec, img) in recs.iter_mut().zip(imgs.chunks(per)) {
+                    rec.images.extend_from_slice(img);
+                }
+            }
             // Policies and recording run in parallel too: the expert's planning costs about as
             // much as a physics step.
             envs.envs()
@@ -169,12 +197,19 @@ pub fn seeds_for(domain: SeedDomain, base: u64, episodes: usize) -> Vec<u64> {
     (0..episodes as u64).map(|i| episode_seed(domain, base, i)).collect()
 }
 
-/// The dataset fields written for `cfg` (ground truth only; images and particles are added by
-/// the renderer and the encoder).
-pub fn dataset_fields(cfg: &PushEnvConfig) -> Vec<FieldSpec> {
+/// Image geometry of a dataset: views and square resolution.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+pub struct ImageSpec {
+    pub views: usize,
+    pub resolution: usize,
+}
+
+/// The dataset fields written for `cfg`: ground truth, plus per-view images when `images` is
+/// given (particles are added later by the encoder, as a group of their own).
+pub fn dataset_fields(cfg: &PushEnvConfig, images: Option<ImageSpec>) -> Vec<FieldSpec> {
     let n = cfg.num_objects;
     let kf = vec![n + 1, cfg.entity_features()];
-    vec![
+    let mut fields = vec![
         FieldSpec::step_f32("actions", vec![3]),
         FieldSpec::step_f32("states", kf.clone()),
         FieldSpec::episode_f32("goal_state", kf),
@@ -184,14 +219,19 @@ pub fn dataset_fields(cfg: &PushEnvConfig) -> Vec<FieldSpec> {
         FieldSpec::episode_f32("goal_object_poses", vec![n, 7]),
         FieldSpec::episode_f32("goal_arm_q", vec![7]),
         FieldSpec::episode_f32("colors", vec![n]),
-    ]
+    ];
+    if let Some(ImageSpec { views, resolution: r }) = images {
+        fields.push(FieldSpec::step_u8("images", vec![views, 3, r, r]));
+        fields.push(FieldSpec::episode_u8("goal_images", vec![views, 3, r, r]));
+    }
+    fields
 }
 
 impl Recorded {
     /// The dataset record of this episode.
     pub fn into_record(self) -> EpisodeRecord {
         let f = |name: &str, v: Vec<f32>| (name.to_string(), FieldData::F32(v));
-        EpisodeRecord {
+        let mut rec = EpisodeRecord {
             seed: self.seed,
             len: self.len,
             success: self.metrics.success,
@@ -206,7 +246,12 @@ impl Recorded {
                 f("goal_arm_q", self.goal_arm_q),
                 f("colors", self.colors),
             ],
+        };
+        if !self.images.is_empty() {
+            rec.fields.push(("images".into(), FieldData::U8(self.images)));
+            rec.fields.push(("goal_images".into(), FieldData::U8(self.goal_images)));
         }
+        rec
     }
 }
 
@@ -237,17 +282,27 @@ pub fn collect_dataset(
     batch: usize,
     out: &Path,
     existing: Existing,
+    mut renderer: Option<&mut dyn SceneRenderer>,
     mut progress: impl FnMut(usize),
 ) -> anyhow::Result<CollectSummary> {
     let seeds = seeds_for(policy.seed_domain(), base_seed, episodes);
+    let images = renderer
+        .as_deref_mut()
+        .map(|r| ImageSpec { views: r.num_views(), resolution: r.resolution() as usize });
+    let extra = match renderer.as_deref_mut() {
+        Some(r) => serde_json::json!({
+            "images": { "views": r.view_names(), "resolution": r.resolution(), "layout": "[T, V, 3, R, R] u8 RGB" }
+        }),
+        None => serde_json::Value::Null,
+    };
     let spec = DatasetSpec {
         env: serde_json::to_value(cfg)?,
         policy: policy.name().to_string(),
         seed: base_seed,
         max_len: cfg.episode_len,
         episodes_per_shard: 64,
-        fields: dataset_fields(cfg),
-        extra: serde_json::Value::Null,
+        fields: dataset_fields(cfg, images),
+        extra,
     };
     let writer = match existing {
         Existing::Refuse => DatasetWriter::create(out, spec),
@@ -256,7 +311,7 @@ pub fn collect_dataset(
     let mut writer = writer.with_context(|| format!("creating dataset {}", out.display()))?;
     let mut metrics = Vec::with_capacity(episodes);
     let mut write_err = None;
-    run_episodes(cfg, policy, &seeds, batch, |rec| {
+    run_episodes(cfg, policy, &seeds, batch, renderer, |rec| {
         metrics.push(rec.metrics);
         if let Err(e) = writer.push(rec.into_record()) {
             write_err = Some(e);
