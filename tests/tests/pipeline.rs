@@ -94,3 +94,39 @@ fn damaged_datasets_are_rejected_with_the_file_named() {
     let e = open_err(&dir, "incomplete detected");
     assert!(e.contains("incomplete"), "{e}");
 }
+
+#[test]
+fn collect_with_images_stores_every_view_of_every_step_and_the_goal() {
+    if std::env::var_os("XDG_RUNTIME_DIR").is_none() {
+        let d = std::env::temp_dir().join(format!("ec-xdg-{}", std::process::id()));
+        let _ = std::fs::create_dir_all(&d);
+        // SAFETY: set before this test starts any thread that reads the environment.
+        unsafe { std::env::set_var("XDG_RUNTIME_DIR", d) };
+    }
+    let tmp = tempfile::tempdir().expect("tempdir");
+    let dir = tmp.path().join("imgs");
+    let mut cfg = PushEnvConfig::new(Task::PushCube, 2);
+    cfg.episode_len = 5;
+    let mut r = ec_render::Renderer::new(ec_render::RendererOptions::paper(32)).expect("renderer");
+    rollout::collect_dataset(
+        &cfg,
+        PolicyKind::Random,
+        3,
+        1,
+        2,
+        &dir,
+        rollout::Existing::Refuse,
+        Some(&mut r),
+        |_| {},
+    )
+    .expect("collect");
+    let ds = Dataset::open(&dir).expect("open");
+    assert_eq!(ds.field_spec("images").expect("images").shape, vec![2, 3, 32, 32]);
+    assert_eq!(ds.meta().extra["images"]["views"][1], "side");
+    let imgs = ds.read_episode_u8("images", 1).expect("read");
+    assert_eq!(imgs.len(), 5 * 2 * 3 * 32 * 32);
+    let goal = ds.read_episode_u8("goal_images", 1).expect("goal");
+    assert_eq!(goal.len(), 2 * 3 * 32 * 32);
+    // The first frame shows the arm at its default pose, the goal image shows it pulled back.
+    assert_ne!(&imgs[..goal.len()], goal.as_slice());
+}

@@ -854,6 +854,10 @@ impl SceneRenderer for Renderer {
         self.opts.resolution
     }
 
+    fn view_names(&self) -> Vec<String> {
+        self.opts.cameras.iter().map(|c| c.name.clone()).collect()
+    }
+
     fn render(&mut self, scenes: &[Scene]) -> Result<Vec<u8>, String> {
         Renderer::render(self, scenes).map_err(|e| e.to_string())
     }
