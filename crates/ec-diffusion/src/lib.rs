@@ -1,6 +1,14 @@
-//! Diffusion over future entity states and actions (skeleton).
+//! Diffusion over future entity states and actions (EC-Diffuser, ec-diffuser-spec §2–§5).
 //!
-//! Planned (issue "EC-Diffuser", spec `ec-diffuser-spec.md` §2–§5): the cosine schedule, x0
-//! prediction, conditioning by inpainting the current state and the goal, the weighted L1
-//! loss, DDPM (and DDIM) sampling, the trainer (EMA, gradient accumulation, exact resume) and
-//! the MPC policy. Nothing is implemented yet.
+//! - [`schedule`]: the cosine schedule and DDPM buffers of the original code.
+//! - [`normalizer`]: per-attribute limits normalisation to [−1, 1], saved with the policy.
+//! - [`windows`]: the original's training windows (goal as the last frame, padding).
+//!
+//! Planned next (issue "EC-Diffuser"): conditioning by inpainting, the weighted L1 loss, DDPM
+//! and DDIM samplers, the trainer and the MPC policy.
+
+pub mod normalizer;
+pub mod schedule;
+pub mod windows;
+
+pub use schedule::Schedule;
