@@ -29,7 +29,7 @@ pub struct LimitsNormalizer {
 }
 
 fn limits(rows: &[f32], dim: usize) -> Result<(Vec<f32>, Vec<f32>), NormalizerError> {
-    if dim == 0 || rows.is_empty() || rows.len() % dim != 0 {
+    if dim == 0 || rows.is_empty() || !rows.len().is_multiple_of(dim) {
         return Err(NormalizerError::Shape { dim, len: rows.len() });
     }
     if let Some((index, &value)) = rows.iter().enumerate().find(|(_, v)| !v.is_finite()) {
