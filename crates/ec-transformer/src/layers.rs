@@ -1,0 +1,132 @@
+//! Small building blocks shared by the denoiser and its transformer, written from candle
+//! primitives so every one of them is differentiable (rust-stack-notes: candle's fused
+//! `layer_norm` / `softmax_last_dim` silently drop gradients).
+//!
+//! Two initialisations exist, as in the original code (ec-diffuser-spec §1.3):
+//! - [`linear_torch_default`]: PyTorch's `nn.Linear` default (kaiming-uniform with a = √5, i.e.
+//!   weight and bias ~ U(±1/√fan_in)), used by the denoiser-level layers;
+//! - [`linear_transformer`]: weight ~ N(0, 0.02), bias 0, what
+//!   `AdaLNParticleTransformer._init_weights` applies to every Linear inside the transformer.
+
+use candle_core::{D, Result, Tensor};
+use candle_nn::{Init, Linear, Module, VarBuilder};
+
+/// Standard deviation of the transformer's normal init (`_init_weights`, std = 0.02).
+pub(crate) const INIT_STD: f64 = 0.02;
+
+/// LayerNorm epsilon of every `nn.LayerNorm(D, elementwise_affine=False, eps=1e-6)`.
+pub(crate) const LN_EPS: f64 = 1e-6;
+
+/// `nn.Linear(fan_in, fan_out, bias)` with PyTorch's default init.
+/// Parameters: `{vb}.weight [fan_out, fan_in]`, `{vb}.bias [fan_out]`.
+pub(crate) fn linear_torch_default(
+    fan_in: usize,
+    fan_out: usize,
+    bias: bool,
+    vb: VarBuilder,
+) -> Result<Linear> {
+    let bound = 1.0 / (fan_in as f64).sqrt();
+    let init = Init::Uniform { lo: -bound, up: bound };
+    let weight = vb.get_with_hints((fan_out, fan_in), "weight", init)?;
+    let bias = if bias { Some(vb.get_with_hints(fan_out, "bias", init)?) } else { None };
+    Ok(Linear::new(weight, bias))
+}
+
+/// `nn.Linear(fan_in, fan_out, bias)` re-initialised as inside the transformer: weight
+/// ~ N(0, 0.02), bias 0.
+pub(crate) fn linear_transformer(
+    fan_in: usize,
+    fan_out: usize,
+    bias: bool,
+    vb: VarBuilder,
+) -> Result<Linear> {
+    let weight =
+        vb.get_with_hints((fan_out, fan_in), "weight", Init::Randn { mean: 0.0, stdev: INIT_STD })?;
+    let bias =
+        if bias { Some(vb.get_with_hints(fan_out, "bias", Init::Const(0.0))?) } else { None };
+    Ok(Linear::new(weight, bias))
+}
+
+/// `nn.Sequential(Linear(i→h), GELU(), Linear(h→o))` with PyTorch default init; the two
+/// Linears sit at indices 0 and 2 of the Sequential, hence the paths `{vb}.0` and `{vb}.2`.
+#[derive(Debug, Clone)]
+pub(crate) struct Mlp {
+    fc1: Linear,
+    fc2: Linear,
+}
+
+impl Mlp {
+    pub(crate) fn new(input: usize, hidden: usize, output: usize, vb: VarBuilder) -> Result<Self> {
+        Ok(Self {
+            fc1: linear_torch_default(input, hidden, true, vb.pp("0"))?,
+            fc2: linear_torch_default(hidden, output, true, vb.pp("2"))?,
+        })
+    }
+}
+
+impl Module for Mlp {
+    /// `[.., i] → [.., o]`. The input should be contiguous: candle's Linear falls back to a
+    /// slow broadcast matmul otherwise.
+    fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        self.fc2.forward(&self.fc1.forward(x)?.gelu_erf()?)
+    }
+}
+
+/// LayerNorm over the last axis without affine parameters, eps 1e-6:
+/// `(x − mean) / sqrt(var + eps)` with the biased variance, as `nn.LayerNorm`.
+pub(crate) fn layer_norm(x: &Tensor) -> Result<Tensor> {
+    let mean = x.mean_keepdim(D::Minus1)?; // [.., 1]
+    let centred = x.broadcast_sub(&mean)?; // [.., D]
+    let var = centred.sqr()?.mean_keepdim(D::Minus1)?; // [.., 1]
+    centred.broadcast_div(&(var + LN_EPS)?.sqrt()?)
+}
+
+/// `modulate(x, shift, scale) = x·(1 + scale) + shift` with `shift`, `scale` given per batch
+/// element and horizon step and broadcast over the token axis.
+///
+/// # Shapes
+/// - `x`: `[B, N, H, D]`
+/// - `shift`, `scale`: `[B, H, D]`
+/// - returns `[B, N, H, D]`
+pub(crate) fn modulate(x: &Tensor, shift: &Tensor, scale: &Tensor) -> Result<Tensor> {
+    let scale = (scale + 1.0)?.unsqueeze(1)?; // [B, 1, H, D]
+    let shift = shift.unsqueeze(1)?; // [B, 1, H, D]
+    x.broadcast_mul(&scale)?.broadcast_add(&shift)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use candle_core::{DType, Device};
+
+    #[test]
+    fn layer_norm_matches_the_definition() -> Result<()> {
+        let x = Tensor::new(&[[1f32, 2., 3., 6.], [-1., -1., -1., -1.]], &Device::Cpu)?;
+        let y = layer_norm(&x)?.to_vec2::<f32>()?;
+        // Row 0: mean 3, biased variance (4 + 1 + 0 + 9)/4 = 3.5.
+        let s = (3.5f32 + 1e-6).sqrt();
+        for (got, want) in y[0].iter().zip([-2.0 / s, -1.0 / s, 0.0, 3.0 / s]) {
+            assert!((got - want).abs() < 1e-6, "{got} vs {want}");
+        }
+        // A constant row has zero variance: eps keeps it finite and zero.
+        assert!(y[1].iter().all(|v| v.abs() < 1e-6));
+        Ok(())
+    }
+
+    #[test]
+    fn modulate_broadcasts_over_tokens() -> Result<()> {
+        let dev = Device::Cpu;
+        let x = Tensor::ones((1, 3, 2, 2), DType::F32, &dev)?; // [B, N, H, D]
+        let shift = Tensor::new(&[[[1f32, 2.], [3., 4.]]], &dev)?; // [B, H, D]
+        let scale = Tensor::new(&[[[1f32, 0.], [-1., 2.]]], &dev)?;
+        let y = modulate(&x, &shift, &scale)?;
+        assert_eq!(y.dims(), [1, 3, 2, 2]);
+        let y = y.flatten_all()?.to_vec1::<f32>()?;
+        // Step 0: 1·(1+1)+1, 1·(1+0)+2; step 1: 1·(1−1)+3, 1·(1+2)+4.
+        let per_token = [3f32, 3., 3., 7.];
+        for token in y.chunks(4) {
+            assert_eq!(token, per_token);
+        }
+        Ok(())
+    }
+}

@@ -1,0 +1,215 @@
+//! The AdaLN particle transformer of EC-Diffuser (ec-diffuser-spec §1.3–§1.4; original
+//! `diffuser/models/transformer_modules.py`: `CausalParticleAttention` with `att_type='self'`,
+//! `AdaLNPINTBlock`, `FinalLayer`, `AdaLNParticleTransformer` with `positional_bias=False`).
+//!
+//! Every Linear here is initialised N(0, 0.02) with zero bias: the original zero-inits its
+//! modulation layers but `self.apply(self._init_weights)` then overwrites them, so the gates
+//! start small and random, not zero (spec §1.3).
+//!
+//! Parameter paths follow the PyTorch module names (`blocks.{i}.attn.query.weight`,
+//! `blocks.{i}.gamma_1.bias`, `ln_f.gamma.weight`, `head.weight`, `pos_emb`, ...).
+
+use candle_core::{D, Result, Tensor};
+use candle_nn::{Init, Linear, Module, VarBuilder};
+
+use crate::config::Config;
+use crate::layers::{INIT_STD, layer_norm, linear_transformer, modulate};
+
+/// Full multi-head self-attention over all N·H tokens: no mask, no relative bias, q/k/v/proj
+/// without bias.
+#[derive(Debug, Clone)]
+struct SelfAttention {
+    query: Linear,
+    key: Linear,
+    value: Linear,
+    proj: Linear,
+    heads: usize,
+    head_dim: usize,
+}
+
+impl SelfAttention {
+    fn new(cfg: &Config, vb: VarBuilder) -> Result<Self> {
+        let d = cfg.width;
+        Ok(Self {
+            query: linear_transformer(d, d, false, vb.pp("query"))?,
+            key: linear_transformer(d, d, false, vb.pp("key"))?,
+            value: linear_transformer(d, d, false, vb.pp("value"))?,
+            proj: linear_transformer(d, d, false, vb.pp("proj"))?,
+            heads: cfg.heads,
+            head_dim: cfg.head_dim(),
+        })
+    }
+
+    /// # Shapes
+    /// - `x`: `[B, N, H, D]`, contiguous
+    /// - returns `[B, N, H, D]`
+    fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        let (b, n, h, d) = x.dims4()?;
+        let tokens = n * h;
+        let x = x.reshape((b, tokens, d))?; // [B, N·H, D], particle-major as the original
+        let split_heads = |t: Tensor| -> Result<Tensor> {
+            t.reshape((b, tokens, self.heads, self.head_dim))? // [B, N·H, nh, hd]
+                .transpose(1, 2)? // [B, nh, N·H, hd]
+                .contiguous()
+        };
+        // 1/√hd is applied to q rather than to the scores: the same product, on a tensor
+        // N·H/hd times smaller than the score matrix.
+        let q = split_heads((self.query.forward(&x)? * (1.0 / (self.head_dim as f64).sqrt()))?)?;
+        let k = split_heads(self.key.forward(&x)?)?; // [B, nh, N·H, hd]
+        let v = split_heads(self.value.forward(&x)?)?; // [B, nh, N·H, hd]
+        let scores = q.matmul(&k.t()?)?; // [B, nh, N·H, N·H]
+        let attn = candle_nn::ops::softmax(&scores, D::Minus1)?; // [B, nh, N·H, N·H]
+        let y = attn.matmul(&v)?; // [B, nh, N·H, hd]
+        let y = y.transpose(1, 2)?.reshape((b, tokens, d))?; // [B, N·H, D]
+        self.proj.forward(&y)?.reshape((b, n, h, d)) // [B, N, H, D]
+    }
+}
+
+/// `MLP`: Linear(D→4D) → exact GELU → Linear(4D→D), paths `fc_1`, `proj`.
+#[derive(Debug, Clone)]
+struct FeedForward {
+    fc_1: Linear,
+    proj: Linear,
+}
+
+impl FeedForward {
+    fn new(cfg: &Config, vb: VarBuilder) -> Result<Self> {
+        let d = cfg.width;
+        Ok(Self {
+            fc_1: linear_transformer(d, 4 * d, true, vb.pp("fc_1"))?,
+            proj: linear_transformer(4 * d, d, true, vb.pp("proj"))?,
+        })
+    }
+
+    /// `[B, N, H, D] → [B, N, H, D]`.
+    fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        self.proj.forward(&self.fc_1.forward(x)?.gelu_erf()?)
+    }
+}
+
+/// `AdaLNPINTBlock`: six separate Linear(D, D) on the conditioning `c` give the attention and
+/// MLP scale/shift/gate; gates are used raw (not 1 + gate).
+#[derive(Debug, Clone)]
+struct AdaLnBlock {
+    attn: SelfAttention,
+    mlp: FeedForward,
+    /// scale_msa
+    gamma_1: Linear,
+    /// shift_msa
+    beta_1: Linear,
+    /// scale_mlp
+    gamma_2: Linear,
+    /// shift_mlp
+    beta_2: Linear,
+    /// gate_msa
+    scale_1: Linear,
+    /// gate_mlp
+    scale_2: Linear,
+}
+
+impl AdaLnBlock {
+    fn new(cfg: &Config, vb: VarBuilder) -> Result<Self> {
+        let d = cfg.width;
+        let modulation = |name: &str| linear_transformer(d, d, true, vb.pp(name));
+        Ok(Self {
+            attn: SelfAttention::new(cfg, vb.pp("attn"))?,
+            mlp: FeedForward::new(cfg, vb.pp("mlp"))?,
+            gamma_1: modulation("gamma_1")?,
+            beta_1: modulation("beta_1")?,
+            gamma_2: modulation("gamma_2")?,
+            beta_2: modulation("beta_2")?,
+            scale_1: modulation("scale_1")?,
+            scale_2: modulation("scale_2")?,
+        })
+    }
+
+    /// `x + gate_msa ⊙ Attn(modulate(LN(x)))`, then `x + gate_mlp ⊙ MLP(modulate(LN(x)))`.
+    ///
+    /// # Shapes
+    /// - `x`: `[B, N, H, D]`
+    /// - `c`: `[B, H, D]`, one conditioning vector per horizon step, shared by its N tokens
+    /// - returns `[B, N, H, D]`
+    fn forward(&self, x: &Tensor, c: &Tensor) -> Result<Tensor> {
+        let scale_msa = self.gamma_1.forward(c)?; // [B, H, D]
+        let shift_msa = self.beta_1.forward(c)?; // [B, H, D]
+        let scale_mlp = self.gamma_2.forward(c)?; // [B, H, D]
+        let shift_mlp = self.beta_2.forward(c)?; // [B, H, D]
+        let gate_msa = self.scale_1.forward(c)?.unsqueeze(1)?; // [B, 1, H, D]
+        let gate_mlp = self.scale_2.forward(c)?.unsqueeze(1)?; // [B, 1, H, D]
+
+        let h = modulate(&layer_norm(x)?, &shift_msa, &scale_msa)?; // [B, N, H, D]
+        let x = (self.attn.forward(&h)?.broadcast_mul(&gate_msa)? + x)?; // [B, N, H, D]
+        let h = modulate(&layer_norm(&x)?, &shift_mlp, &scale_mlp)?; // [B, N, H, D]
+        self.mlp.forward(&h)?.broadcast_mul(&gate_mlp)? + x // [B, N, H, D]
+    }
+}
+
+/// `FinalLayer`: LN, then modulate with scale `gamma(c)` and shift `beta(c)`; no gate.
+#[derive(Debug, Clone)]
+struct FinalLayer {
+    gamma: Linear,
+    beta: Linear,
+}
+
+impl FinalLayer {
+    fn new(cfg: &Config, vb: VarBuilder) -> Result<Self> {
+        let d = cfg.width;
+        Ok(Self {
+            gamma: linear_transformer(d, d, true, vb.pp("gamma"))?,
+            beta: linear_transformer(d, d, true, vb.pp("beta"))?,
+        })
+    }
+
+    /// `x: [B, N, H, D]`, `c: [B, H, D]` → `[B, N, H, D]`.
+    fn forward(&self, x: &Tensor, c: &Tensor) -> Result<Tensor> {
+        let scale = self.gamma.forward(c)?; // [B, H, D]
+        let shift = self.beta.forward(c)?; // [B, H, D]
+        modulate(&layer_norm(x)?, &shift, &scale)
+    }
+}
+
+/// `AdaLNParticleTransformer` (`positional_bias=False`): timestep positional embedding,
+/// the AdaLN blocks, the final modulation and a bias-free head Linear(D, D).
+#[derive(Debug, Clone)]
+pub(crate) struct ParticleTransformer {
+    /// `[1, horizon, D]`, N(0, 0.02); added to every token of a timestep.
+    pos_emb: Tensor,
+    blocks: Vec<AdaLnBlock>,
+    ln_f: FinalLayer,
+    head: Linear,
+}
+
+impl ParticleTransformer {
+    pub(crate) fn new(cfg: &Config, vb: VarBuilder) -> Result<Self> {
+        let d = cfg.width;
+        let pos_emb = vb.get_with_hints(
+            (1, cfg.horizon, d),
+            "pos_emb",
+            Init::Randn { mean: 0.0, stdev: INIT_STD },
+        )?;
+        let blocks = (0..cfg.layers)
+            .map(|i| AdaLnBlock::new(cfg, vb.pp("blocks").pp(i)))
+            .collect::<Result<Vec<_>>>()?;
+        Ok(Self {
+            pos_emb,
+            blocks,
+            ln_f: FinalLayer::new(cfg, vb.pp("ln_f"))?,
+            head: linear_transformer(d, d, false, vb.pp("head"))?,
+        })
+    }
+
+    /// # Shapes
+    /// - `tokens`: `[B, N, H, D]` with H ≤ horizon, contiguous
+    /// - `c`: `[B, H, D]`, `action_tok + t_emb` per horizon step
+    /// - returns `[B, N, H, D]`
+    pub(crate) fn forward(&self, tokens: &Tensor, c: &Tensor) -> Result<Tensor> {
+        let (_, _, h, d) = tokens.dims4()?;
+        let pos = self.pos_emb.narrow(1, 0, h)?.reshape((1, 1, h, d))?; // [1, 1, H, D]
+        let mut x = tokens.broadcast_add(&pos)?; // [B, N, H, D]
+        for block in &self.blocks {
+            x = block.forward(&x, c)?; // [B, N, H, D]
+        }
+        let x = self.ln_f.forward(&x, c)?; // [B, N, H, D]
+        self.head.forward(&x) // [B, N, H, D]
+    }
+}
