@@ -1,14 +1,17 @@
 //! Diffusion over future entity states and actions (EC-Diffuser, ec-diffuser-spec §2–§5).
 //!
 //! - [`schedule`]: the cosine schedule and DDPM buffers of the original code.
+//! - [`diffusion`]: conditioning by inpainting, the weighted L1 loss, DDPM and DDIM sampling.
 //! - [`normalizer`]: per-attribute limits normalisation to [−1, 1], saved with the policy.
 //! - [`windows`]: the original's training windows (goal as the last frame, padding).
 //!
-//! Planned next (issue "EC-Diffuser"): conditioning by inpainting, the weighted L1 loss, DDPM
-//! and DDIM samplers, the trainer and the MPC policy.
+//! Planned next (issue "EC-Diffuser"): the trainer (EMA, accumulation, exact resume) and the
+//! MPC policy.
 
+pub mod diffusion;
 pub mod normalizer;
 pub mod schedule;
 pub mod windows;
 
+pub use diffusion::{DenoiseNet, Diffusion, DiffusionConfig};
 pub use schedule::Schedule;
