@@ -88,10 +88,6 @@ pub struct Loss {
     pub a0_loss: Tensor,
 }
 
-fn f32s(v: &[f64]) -> Vec<f32> {
-    v.iter().map(|&x| x as f32).collect()
-}
-
 impl Diffusion {
     pub fn new(cfg: DiffusionConfig, device: &Device) -> Result<Self> {
         cfg.validate().map_err(candle_core::Error::msg)?;
