@@ -5,12 +5,14 @@
 //! - [`normalizer`]: per-attribute limits normalisation to [−1, 1], saved with the policy.
 //! - [`windows`]: the original's training windows (goal as the last frame, padding).
 //!
-//! Planned next (issue "EC-Diffuser"): the trainer (EMA, accumulation, exact resume) and the
-//! MPC policy.
+//! - [`train`]: Adam, gradient accumulation, EMA, checkpoints that resume exactly.
+//!
+//! Planned next (issue "EC-Diffuser"): the MPC policy, the `train` and `eval` verbs.
 
 pub mod diffusion;
 pub mod normalizer;
 pub mod schedule;
+pub mod train;
 pub mod windows;
 
 pub use diffusion::{DenoiseNet, Diffusion, DiffusionConfig};

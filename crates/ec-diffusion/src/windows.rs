@@ -180,13 +180,13 @@ impl Windows {
 }
 
 #[cfg(test)]
-mod tests {
+pub(crate) mod test_util {
     use super::*;
     use ec_data::dataset::{DatasetSpec, DatasetWriter, EpisodeRecord, FieldSpec};
 
     /// Episode k of length `len`: entity value at step t = 10k + t (2 entities × 1 feature:
     /// [v, −v]), goal [100, −100], action [t].
-    fn dataset(dir: &std::path::Path, lens: &[usize], success: &[bool]) -> Dataset {
+    pub(crate) fn dataset(dir: &std::path::Path, lens: &[usize], success: &[bool]) -> Dataset {
         let spec = DatasetSpec {
             env: serde_json::Value::Null,
             policy: "test".into(),
@@ -216,6 +216,13 @@ mod tests {
         w.finish().expect("finish");
         Dataset::open(dir).expect("open")
     }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    use super::test_util::dataset;
 
     #[test]
     fn windows_follow_the_original_goal_dataset() {

@@ -1,0 +1,427 @@
+//! Training of the diffusion policy (ec-diffuser-spec §5.1): Adam (lr 8e-5, PyTorch defaults),
+//! batch 32 with 2-step gradient accumulation, EMA 0.995 every 10 steps (a hard copy before step
+//! 2000), checkpoints with the optimiser state, the EMA, the RNG and the step so that a killed
+//! run resumes exactly, and a guard that stops on a non-finite loss.
+//!
+//! Parameters are handled in name order, so updates and checkpoints do not depend on hash-map
+//! iteration order.
+
+use crate::diffusion::{DenoiseNet, Diffusion};
+use crate::windows::Windows;
+use candle_core::{Device, Result, Tensor, Var};
+use candle_nn::VarMap;
+use ec_data::atomic::temp_path;
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use serde::{Deserialize, Serialize};
+use std::collections::HashMap;
+use std::path::Path;
+
+/// Optimisation settings.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct TrainConfig {
+    pub lr: f64,
+    pub batch: usize,
+    /// Micro-batches per optimiser step (the loss is divided by this).
+    pub accumulate: usize,
+    pub ema_decay: f64,
+    pub ema_every: usize,
+    /// Before this step the EMA is a copy of the model.
+    pub ema_start: usize,
+    pub seed: u64,
+}
+
+impl TrainConfig {
+    /// The original's settings.
+    pub fn paper() -> Self {
+        Self {
+            lr: 8e-5,
+            batch: 32,
+            accumulate: 2,
+            ema_decay: 0.995,
+            ema_every: 10,
+            ema_start: 2000,
+            seed: 42,
+        }
+    }
+}
+
+/// One optimiser step's log line.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct StepLog {
+    pub step: usize,
+    pub loss: f32,
+    pub a0_loss: f32,
+}
+
+/// Adam as in PyTorch (betas 0.9/0.999, eps 1e-8, no weight decay), with state we can save.
+struct Adam {
+    m: Vec<Tensor>,
+    v: Vec<Tensor>,
+    t: usize,
+}
+
+/// The trainer: owns the optimiser, the EMA copy and the data RNG.
+pub struct Trainer {
+    pub cfg: TrainConfig,
+    names: Vec<String>,
+    vars: Vec<Var>,
+    ema: Vec<Tensor>,
+    adam: Adam,
+    rng: ChaCha8Rng,
+    /// Optimiser steps taken.
+    pub step: usize,
+}
+
+fn sorted_vars(varmap: &VarMap) -> (Vec<String>, Vec<Var>) {
+    let data = varmap.data().lock().expect("the VarMap lock is never poisoned by this crate");
+    let mut named: Vec<(String, Var)> = data.iter().map(|(k, v)| (k.clone(), v.clone())).collect();
+    named.sort_by(|a, b| a.0.cmp(&b.0));
+    named.into_iter().unzip()
+}
+
+impl Trainer {
+    /// A trainer for the parameters in `varmap`.
+    pub fn new(cfg: TrainConfig, varmap: &VarMap) -> Result<Self> {
+        if cfg.batch == 0
+            || cfg.accumulate == 0
+            || cfg.ema_every == 0
+            || cfg.lr.is_nan()
+            || cfg.lr <= 0.0
+        {
+            candle_core::bail!(
+                "train config needs batch, accumulate, ema_every ≥ 1 and lr > 0, got {cfg:?}"
+            );
+        }
+        let (names, vars) = sorted_vars(varmap);
+        let zeros = |v: &Var| v.as_tensor().zeros_like();
+        let m = vars.iter().map(zeros).collect::<Result<Vec<_>>>()?;
+        let v = vars.iter().map(zeros).collect::<Result<Vec<_>>>()?;
+        let ema = vars.iter().map(|v| v.as_tensor().copy()).collect::<Result<Vec<_>>>()?;
+        let rng = ChaCha8Rng::seed_from_u64(cfg.seed);
+        Ok(Self { cfg, names, vars, ema, adam: Adam { m, v, t: 0 }, rng, step: 0 })
+    }
+
+    /// One optimiser step on `accumulate` random micro-batches of windows.
+    pub fn train_step(
+        &mut self,
+        diffusion: &Diffusion,
+        net: &dyn DenoiseNet,
+        data: &Windows,
+        dev: &Device,
+    ) -> Result<StepLog> {
+        let (h, d) = (data.horizon, data.transition_dim());
+        let mut grads: Vec<Option<Tensor>> = vec![None; self.vars.len()];
+        let (mut loss_sum, mut a0_sum) = (0f32, 0f32);
+        let mut buf = Vec::new();
+        for _ in 0..self.cfg.accumulate {
+            let mut x0 = Vec::with_capacity(self.cfg.batch * h * d);
+            for _ in 0..self.cfg.batch {
+                let i = self.rng.random_range(0..data.len());
+                data.window(i, &mut buf);
+                x0.extend_from_slice(&buf);
+            }
+            let x0 = Tensor::from_vec(x0, (self.cfg.batch, h, d), dev)?;
+            let t = diffusion.random_steps(self.cfg.batch, &mut self.rng);
+            let noise = Diffusion::noise_like(&x0, &mut self.rng)?;
+            let l = diffusion.loss(net, &x0, &t, &noise)?;
+            let lv = l.loss.to_scalar::<f32>()?;
+            if !lv.is_finite() {
+                candle_core::bail!(
+                    "non-finite loss {lv} at step {}: stopping; the last checkpoint is intact",
+                    self.step
+                );
+            }
+            loss_sum += lv;
+            a0_sum += l.a0_loss.to_scalar::<f32>()?;
+            let g = (l.loss / self.cfg.accumulate as f64)?.backward()?;
+            for (k, v) in self.vars.iter().enumerate() {
+                if let Some(gk) = g.get(v.as_tensor()) {
+                    grads[k] = Some(match grads[k].take() {
+                        Some(acc) => (acc + gk)?,
+                        None => gk.clone(),
+                    });
+                }
+            }
+        }
+        self.adam.t += 1;
+        let (b1, b2, eps) = (0.9f64, 0.999f64, 1e-8f64);
+        let bc1 = 1.0 - b1.powi(self.adam.t as i32);
+        let bc2 = 1.0 - b2.powi(self.adam.t as i32);
+        for (k, v) in self.vars.iter().enumerate() {
+            let Some(g) = grads[k].take() else { continue };
+            let m = ((&self.adam.m[k] * b1)? + (&g * (1.0 - b1))?)?;
+            let vv = ((&self.adam.v[k] * b2)? + (g.sqr()? * (1.0 - b2))?)?;
+            let update = ((&m / bc1)? / ((&vv / bc2)?.sqrt()? + eps)?)?;
+            v.set(&(v.as_tensor() - (update * self.cfg.lr)?)?)?;
+            self.adam.m[k] = m;
+            self.adam.v[k] = vv;
+        }
+        self.step += 1;
+        if self.step.is_multiple_of(self.cfg.ema_every) {
+            for (e, v) in self.ema.iter_mut().zip(&self.vars) {
+                *e = if self.step < self.cfg.ema_start {
+                    v.as_tensor().copy()?
+                } else {
+                    ((&*e * self.cfg.ema_decay)? + (v.as_tensor() * (1.0 - self.cfg.ema_decay))?)?
+                };
+            }
+        }
+        let n = self.cfg.accumulate as f32;
+        Ok(StepLog { step: self.step, loss: loss_sum / n, a0_loss: a0_sum / n })
+    }
+
+    /// The EMA weights by parameter name (evaluation uses these).
+    pub fn ema_tensors(&self) -> HashMap<String, Tensor> {
+        self.names.iter().cloned().zip(self.ema.iter().cloned()).collect()
+    }
+
+    /// Writes `dir/trainer.safetensors` (model, EMA, Adam moments) and `dir/trainer.json`
+    /// (step, Adam step, RNG position, config), each atomically.
+    pub fn save(&self, dir: &Path) -> Result<()> {
+        std::fs::create_dir_all(dir)?;
+        let mut map: HashMap<String, Tensor> = HashMap::new();
+        for (k, name) in self.names.iter().enumerate() {
+            map.insert(format!("model.{name}"), self.vars[k].as_tensor().clone());
+            map.insert(format!("ema.{name}"), self.ema[k].clone());
+            map.insert(format!("adam_m.{name}"), self.adam.m[k].clone());
+            map.insert(format!("adam_v.{name}"), self.adam.v[k].clone());
+        }
+        let path = dir.join(TRAINER_TENSORS);
+        let tmp = temp_path(&path);
+        candle_core::safetensors::save(&map, &tmp)?;
+        std::fs::rename(&tmp, &path)?;
+        let state = TrainerState {
+            format: TRAINER_FORMAT.into(),
+            version: 1,
+            step: self.step,
+            adam_t: self.adam.t,
+            rng_seed: self.rng.get_seed().iter().map(|b| format!("{b:02x}")).collect(),
+            rng_stream: self.rng.get_stream(),
+            rng_word_pos: self.rng.get_word_pos().to_string(),
+            train: self.cfg.clone(),
+        };
+        let json = serde_json::to_vec_pretty(&state).map_err(candle_core::Error::wrap)?;
+        ec_data::atomic::write_atomic(&dir.join(TRAINER_STATE), &json)?;
+        Ok(())
+    }
+
+    /// Restores a trainer saved by [`Trainer::save`] into `varmap` (which must hold the same
+    /// parameters). Errors name the file and the parameter.
+    pub fn load(dir: &Path, varmap: &VarMap, dev: &Device) -> Result<Self> {
+        let sp = dir.join(TRAINER_STATE);
+        let bytes = std::fs::read(&sp)
+            .map_err(|e| candle_core::Error::msg(format!("{}: {e}", sp.display())))?;
+        let state: TrainerState = serde_json::from_slice(&bytes)
+            .map_err(|e| candle_core::Error::msg(format!("{}: {e}", sp.display())))?;
+        if state.format != TRAINER_FORMAT || state.version != 1 {
+            candle_core::bail!(
+                "{}: format {} v{} is not {TRAINER_FORMAT} v1",
+                sp.display(),
+                state.format,
+                state.version
+            );
+        }
+        let tp = dir.join(TRAINER_TENSORS);
+        let tensors = candle_core::safetensors::load(&tp, dev)
+            .map_err(|e| candle_core::Error::msg(format!("{}: {e}", tp.display())))?;
+        let mut t = Self::new(state.train.clone(), varmap)?;
+        let get = |key: String| {
+            tensors.get(&key).cloned().ok_or_else(|| {
+                candle_core::Error::msg(format!("{}: missing tensor '{key}'", tp.display()))
+            })
+        };
+        for k in 0..t.names.len() {
+            let name = &t.names[k];
+            let model = get(format!("model.{name}"))?;
+            if model.shape() != t.vars[k].shape() {
+                candle_core::bail!(
+                    "{}: '{name}' has shape {:?}, the model {:?}",
+                    tp.display(),
+                    model.shape(),
+                    t.vars[k].shape()
+                );
+            }
+            t.vars[k].set(&model)?;
+            t.ema[k] = get(format!("ema.{name}"))?;
+            t.adam.m[k] = get(format!("adam_m.{name}"))?;
+            t.adam.v[k] = get(format!("adam_v.{name}"))?;
+        }
+        let mut seed = [0u8; 32];
+        if state.rng_seed.len() != 64 {
+            candle_core::bail!("{}: rng_seed must be 64 hex digits", sp.display());
+        }
+        for (i, b) in seed.iter_mut().enumerate() {
+            *b = u8::from_str_radix(&state.rng_seed[2 * i..2 * i + 2], 16)
+                .map_err(|e| candle_core::Error::msg(format!("{}: rng_seed: {e}", sp.display())))?;
+        }
+        let mut rng = ChaCha8Rng::from_seed(seed);
+        rng.set_stream(state.rng_stream);
+        rng.set_word_pos(state.rng_word_pos.parse::<u128>().map_err(|e| {
+            candle_core::Error::msg(format!("{}: rng_word_pos: {e}", sp.display()))
+        })?);
+        t.rng = rng;
+        t.step = state.step;
+        t.adam.t = state.adam_t;
+        Ok(t)
+    }
+}
+
+/// File names of a trainer checkpoint.
+pub const TRAINER_TENSORS: &str = "trainer.safetensors";
+pub const TRAINER_STATE: &str = "trainer.json";
+const TRAINER_FORMAT: &str = "ec-diffusion-trainer";
+
+#[derive(Debug, Serialize, Deserialize)]
+struct TrainerState {
+    format: String,
+    version: u32,
+    step: usize,
+    adam_t: usize,
+    rng_seed: String,
+    rng_stream: u64,
+    rng_word_pos: String,
+    train: TrainConfig,
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::diffusion::DiffusionConfig;
+    use crate::windows::{WindowFields, test_util::dataset};
+    use candle_core::DType;
+    use ec_transformer::{Config, Denoiser, seeded_var_builder};
+
+    struct Setup {
+        _tmp: tempfile::TempDir,
+        data: Windows,
+        diffusion: Diffusion,
+        net_cfg: Config,
+    }
+
+    fn setup() -> Setup {
+        let tmp = tempfile::tempdir().expect("tmp");
+        let ds = dataset(tmp.path(), &[8, 6, 7], &[true, true, false]);
+        let data = Windows::load(&ds, &WindowFields::ground_truth(), 5).expect("windows");
+        let diffusion = Diffusion::new(DiffusionConfig::paper(5, 1, 2), &Device::Cpu).expect("d");
+        let mut net_cfg = Config::cpu(1, 1, 2, 1);
+        net_cfg.width = 32;
+        net_cfg.hidden = 32;
+        net_cfg.layers = 2;
+        net_cfg.heads = 2;
+        Setup { _tmp: tmp, data, diffusion, net_cfg }
+    }
+
+    fn model(cfg: &Config, seed: u64) -> (VarMap, Denoiser) {
+        let vm = VarMap::new();
+        let net = Denoiser::new(cfg, seeded_var_builder(&vm, seed, DType::F32, &Device::Cpu))
+            .expect("net");
+        (vm, net)
+    }
+
+    fn small_cfg() -> TrainConfig {
+        TrainConfig {
+            lr: 1e-3,
+            batch: 8,
+            accumulate: 2,
+            ema_decay: 0.9,
+            ema_every: 2,
+            ema_start: 4,
+            seed: 5,
+        }
+    }
+
+    #[test]
+    fn loss_goes_down_on_a_tiny_dataset() {
+        let s = setup();
+        let (vm, net) = model(&s.net_cfg, 1);
+        let mut t = Trainer::new(small_cfg(), &vm).expect("trainer");
+        let first: f32 = (0..5)
+            .map(|_| t.train_step(&s.diffusion, &net, &s.data, &Device::Cpu).expect("step").loss)
+            .sum::<f32>()
+            / 5.0;
+        for _ in 0..300 {
+            t.train_step(&s.diffusion, &net, &s.data, &Device::Cpu).expect("step");
+        }
+        let last: f32 = (0..5)
+            .map(|_| t.train_step(&s.diffusion, &net, &s.data, &Device::Cpu).expect("step").loss)
+            .sum::<f32>()
+            / 5.0;
+        assert!(last < first * 0.8, "loss {first} -> {last}");
+    }
+
+    #[test]
+    fn a_resumed_run_continues_exactly() {
+        let s = setup();
+        let dev = Device::Cpu;
+        // Uninterrupted: 8 steps.
+        let (vm, net) = model(&s.net_cfg, 3);
+        let mut t = Trainer::new(small_cfg(), &vm).expect("trainer");
+        let full: Vec<f32> = (0..8)
+            .map(|_| t.train_step(&s.diffusion, &net, &s.data, &dev).expect("step").loss)
+            .collect();
+        // Interrupted after 5 steps, restored into a freshly initialised model (other seed).
+        let tmp = tempfile::tempdir().expect("tmp");
+        let (vm1, net1) = model(&s.net_cfg, 3);
+        let mut t1 = Trainer::new(small_cfg(), &vm1).expect("trainer");
+        let mut resumed: Vec<f32> = (0..5)
+            .map(|_| t1.train_step(&s.diffusion, &net1, &s.data, &dev).expect("step").loss)
+            .collect();
+        t1.save(tmp.path()).expect("save");
+        drop((t1, net1, vm1));
+        let (vm2, net2) = model(&s.net_cfg, 99);
+        let mut t2 = Trainer::load(tmp.path(), &vm2, &dev).expect("load");
+        assert_eq!(t2.step, 5);
+        resumed.extend(
+            (0..3).map(|_| t2.train_step(&s.diffusion, &net2, &s.data, &dev).expect("step").loss),
+        );
+        assert_eq!(full, resumed);
+        let a = t.ema_tensors();
+        let b = t2.ema_tensors();
+        for (k, v) in &a {
+            let d = (v - &b[k])
+                .expect("d")
+                .abs()
+                .expect("a")
+                .max_all()
+                .expect("m")
+                .to_scalar::<f32>()
+                .expect("s");
+            assert_eq!(d, 0.0, "EMA {k} differs");
+        }
+    }
+
+    #[test]
+    fn a_non_finite_loss_stops_training_with_a_clear_error() {
+        struct Broken<'a>(&'a Denoiser);
+        impl DenoiseNet for Broken<'_> {
+            fn forward(&self, x: &Tensor, t: &Tensor) -> Result<Tensor> {
+                self.0.forward(x, t)? * f64::NAN
+            }
+        }
+        let s = setup();
+        let (vm, net) = model(&s.net_cfg, 1);
+        let mut t = Trainer::new(small_cfg(), &vm).expect("trainer");
+        let e = t
+            .train_step(&s.diffusion, &Broken(&net), &s.data, &Device::Cpu)
+            .err()
+            .map(|e| e.to_string())
+            .unwrap_or_default();
+        assert!(e.contains("non-finite loss"), "{e}");
+        assert_eq!(t.step, 0, "no update was applied");
+    }
+
+    #[test]
+    fn loading_a_damaged_checkpoint_names_the_file() {
+        let s = setup();
+        let (vm, _net) = model(&s.net_cfg, 1);
+        let tmp = tempfile::tempdir().expect("tmp");
+        Trainer::new(small_cfg(), &vm).expect("trainer").save(tmp.path()).expect("save");
+        std::fs::write(tmp.path().join(TRAINER_STATE), b"{ not json").expect("write");
+        let e = Trainer::load(tmp.path(), &vm, &Device::Cpu)
+            .err()
+            .map(|e| e.to_string())
+            .unwrap_or_default();
+        assert!(e.contains(TRAINER_STATE), "{e}");
+    }
+}
