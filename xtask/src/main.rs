@@ -6,6 +6,7 @@
 
 mod bench;
 mod collect;
+mod policy;
 mod reproduce;
 mod viz;
 
@@ -30,6 +31,10 @@ enum Cmd {
     Reproduce(reproduce::ReproduceArgs),
     /// Write image grids and GIF rollouts of a dataset's episodes.
     Viz(viz::VizArgs),
+    /// Train the EC-Diffuser policy on an episode dataset (resumes an interrupted run).
+    Train(policy::TrainArgs),
+    /// Evaluate a trained policy with MPC on fresh evaluation episodes.
+    Eval(policy::EvalArgs),
 }
 
 fn main() -> anyhow::Result<()> {
@@ -40,5 +45,7 @@ fn main() -> anyhow::Result<()> {
         Cmd::Bench(a) => bench::bench(a),
         Cmd::Reproduce(a) => reproduce::reproduce(a),
         Cmd::Viz(a) => viz::viz(a),
+        Cmd::Train(a) => policy::train(a),
+        Cmd::Eval(a) => policy::eval(a),
     }
 }

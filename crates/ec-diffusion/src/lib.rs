@@ -6,11 +6,11 @@
 //! - [`windows`]: the original's training windows (goal as the last frame, padding).
 //!
 //! - [`train`]: Adam, gradient accumulation, EMA, checkpoints that resume exactly.
-//!
-//! Planned next (issue "EC-Diffuser"): the MPC policy, the `train` and `eval` verbs.
+//! - [`policy`]: the MPC policy, saved with its configs and normalisers.
 
 pub mod diffusion;
 pub mod normalizer;
+pub mod policy;
 pub mod schedule;
 pub mod train;
 pub mod windows;

@@ -1,0 +1,218 @@
+//! The MPC policy (ec-diffuser-spec §4): at every environment step, sample a plan conditioned
+//! on the current entities and the goal, execute its first action. One sample per
+//! environment, batched over environments; evaluation uses the EMA weights.
+//!
+//! A policy directory holds `policy.json` (format, version, every config, the normalisers) and
+//! the trainer checkpoint (`trainer.safetensors`, whose `ema.*` tensors are the weights used).
+
+use crate::diffusion::{Diffusion, DiffusionConfig};
+use crate::normalizer::LimitsNormalizer;
+use crate::train::{TRAINER_TENSORS, TrainConfig};
+use crate::windows::WindowFields;
+use candle_core::{DType, Device, Result, Tensor};
+use candle_nn::VarBuilder;
+use serde::{Deserialize, Serialize};
+use std::collections::HashMap;
+use std::path::Path;
+
+/// File name of the policy description.
+pub const POLICY_FILE: &str = "policy.json";
+const POLICY_FORMAT: &str = "ec-diffusion-policy";
+
+/// Which sampler the policy uses.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum Sampler {
+    /// Ancestral DDPM over all T steps (the original).
+    Ddpm,
+    /// Deterministic DDIM over this many steps.
+    Ddim(usize),
+}
+
+/// Everything needed to rebuild a policy, saved beside its weights.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct PolicySpec {
+    pub format: String,
+    pub version: u32,
+    pub net: ec_transformer::Config,
+    pub diffusion: DiffusionConfig,
+    pub train: TrainConfig,
+    pub fields: WindowFields,
+    /// Features per entity (the entity normaliser's dimension).
+    pub features: usize,
+    pub entity_norm: LimitsNormalizer,
+    pub action_norm: LimitsNormalizer,
+    /// The dataset the policy was trained on and its environment config, for the record.
+    pub dataset: String,
+    pub env: serde_json::Value,
+    pub sampler: Sampler,
+}
+
+impl PolicySpec {
+    pub fn new(parts: PolicySpecParts) -> Self {
+        Self {
+            format: POLICY_FORMAT.into(),
+            version: 1,
+            net: parts.net,
+            diffusion: parts.diffusion,
+            train: parts.train,
+            fields: parts.fields,
+            features: parts.features,
+            entity_norm: parts.entity_norm,
+            action_norm: parts.action_norm,
+            dataset: parts.dataset,
+            env: parts.env,
+            sampler: Sampler::Ddpm,
+        }
+    }
+
+    /// Writes `dir/policy.json` atomically.
+    pub fn save(&self, dir: &Path) -> std::io::Result<()> {
+        let json = serde_json::to_vec_pretty(self).map_err(std::io::Error::other)?;
+        ec_data::atomic::write_atomic(&dir.join(POLICY_FILE), &json)
+    }
+
+    /// Reads and validates `dir/policy.json`.
+    pub fn load(dir: &Path) -> Result<Self> {
+        let p = dir.join(POLICY_FILE);
+        let err = |m: String| candle_core::Error::msg(format!("{}: {m}", p.display()));
+        let bytes = std::fs::read(&p).map_err(|e| err(e.to_string()))?;
+        let s: Self = serde_json::from_slice(&bytes).map_err(|e| err(e.to_string()))?;
+        if s.format != POLICY_FORMAT || s.version != 1 {
+            return Err(err(format!(
+                "format {} v{} is not {POLICY_FORMAT} v1",
+                s.format, s.version
+            )));
+        }
+        s.net.validate().map_err(|e| err(format!("net: {e}")))?;
+        s.diffusion.validate().map_err(|e| err(format!("diffusion: {e}")))?;
+        if s.net.transition_dim() != s.diffusion.transition_dim() {
+            return Err(err(format!(
+                "net transition dim {} != diffusion transition dim {}",
+                s.net.transition_dim(),
+                s.diffusion.transition_dim()
+            )));
+        }
+        Ok(s)
+    }
+}
+
+/// The pieces of a [`PolicySpec`] (so callers do not set the format fields).
+pub struct PolicySpecParts {
+    pub net: ec_transformer::Config,
+    pub diffusion: DiffusionConfig,
+    pub train: TrainConfig,
+    pub fields: WindowFields,
+    pub features: usize,
+    pub entity_norm: LimitsNormalizer,
+    pub action_norm: LimitsNormalizer,
+    pub dataset: String,
+    pub env: serde_json::Value,
+}
+
+/// A loaded policy.
+pub struct Policy {
+    pub spec: PolicySpec,
+    net: ec_transformer::Denoiser,
+    diffusion: Diffusion,
+    dev: Device,
+}
+
+impl Policy {
+    /// Loads `policy.json` and the EMA weights of the trainer checkpoint in `dir`.
+    pub fn load(dir: &Path, dev: &Device) -> Result<Self> {
+        let spec = PolicySpec::load(dir)?;
+        let tp = dir.join(TRAINER_TENSORS);
+        let all = candle_core::safetensors::load(&tp, dev)
+            .map_err(|e| candle_core::Error::msg(format!("{}: {e}", tp.display())))?;
+        let ema: HashMap<String, Tensor> = all
+            .into_iter()
+            .filter_map(|(k, v)| k.strip_prefix("ema.").map(|n| (n.to_string(), v)))
+            .collect();
+        if ema.is_empty() {
+            candle_core::bail!("{}: no 'ema.*' tensors", tp.display());
+        }
+        let vb = VarBuilder::from_tensors(ema, DType::F32, dev);
+        let net = ec_transformer::Denoiser::new(&spec.net, vb)
+            .map_err(|e| candle_core::Error::msg(format!("{}: {e}", tp.display())))?;
+        let diffusion = Diffusion::new(spec.diffusion.clone(), dev)?;
+        Ok(Self { spec, net, diffusion, dev: dev.clone() })
+    }
+
+    /// Actions for a batch of environments: `states` and `goals` are raw entities
+    /// `[B, P·F]`; returns raw actions `[B, A]`.
+    pub fn act(&self, states: &[f32], goals: &[f32], seed: u64) -> Result<Vec<f32>> {
+        let e = self.spec.diffusion.entity_dim;
+        if states.len() != goals.len() || states.is_empty() || !states.len().is_multiple_of(e) {
+            candle_core::bail!(
+                "policy.act: states ({}) and goals ({}) must be whole rows of {e} entity values",
+                states.len(),
+                goals.len()
+            );
+        }
+        let b = states.len() / e;
+        let (mut s, mut g) = (states.to_vec(), goals.to_vec());
+        self.spec.entity_norm.normalize(&mut s);
+        self.spec.entity_norm.normalize(&mut g);
+        let s = Tensor::from_vec(s, (b, e), &self.dev)?;
+        let g = Tensor::from_vec(g, (b, e), &self.dev)?;
+        let plan = match self.spec.sampler {
+            Sampler::Ddpm => self.diffusion.sample_ddpm(&self.net, &s, &g, seed)?,
+            Sampler::Ddim(k) => self.diffusion.sample_ddim(&self.net, &s, &g, k, seed)?,
+        };
+        let mut a = self.diffusion.first_action(&plan)?.flatten_all()?.to_vec1::<f32>()?;
+        self.spec.action_norm.unnormalize(&mut a);
+        Ok(a)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::train::Trainer;
+    use crate::windows::{Windows, test_util::dataset};
+    use candle_nn::VarMap;
+    use ec_transformer::{Denoiser, seeded_var_builder};
+
+    #[test]
+    fn a_saved_policy_loads_and_acts_deterministically() {
+        let tmp = tempfile::tempdir().expect("tmp");
+        let ds = dataset(&tmp.path().join("ds"), &[8, 6], &[true, true]);
+        let data = Windows::load(&ds, &WindowFields::ground_truth(), 5).expect("windows");
+        let mut net = ec_transformer::Config::cpu(1, 1, 2, 1);
+        (net.width, net.hidden, net.layers, net.heads) = (32, 32, 1, 2);
+        let diffusion = DiffusionConfig::paper(5, 1, 2);
+        let train = TrainConfig { batch: 4, ..TrainConfig::paper() };
+        let vm = VarMap::new();
+        let _net =
+            Denoiser::new(&net, seeded_var_builder(&vm, 1, DType::F32, &Device::Cpu)).expect("net");
+        let dir = tmp.path().join("policy");
+        Trainer::new(train.clone(), &vm).expect("trainer").save(&dir).expect("save");
+        let spec = PolicySpec::new(PolicySpecParts {
+            net,
+            diffusion,
+            train,
+            fields: WindowFields::ground_truth(),
+            features: data.features,
+            entity_norm: data.entity_norm.clone(),
+            action_norm: data.action_norm.clone(),
+            dataset: "test".into(),
+            env: serde_json::Value::Null,
+        });
+        spec.save(&dir).expect("spec");
+        let p = Policy::load(&dir, &Device::Cpu).expect("load");
+        assert_eq!(p.spec, spec);
+        let states = [1.0, -1.0, 3.0, -3.0, 12.0, -12.0];
+        let goals = [100.0, -100.0, 100.0, -100.0, 100.0, -100.0];
+        let a = p.act(&states, &goals, 7).expect("act");
+        assert_eq!(a.len(), 3);
+        // Unnormalised actions stay inside the training range [0, 7].
+        assert!(a.iter().all(|v| (0.0..=7.0).contains(v)), "{a:?}");
+        assert_eq!(a, p.act(&states, &goals, 7).expect("act"));
+        assert!(p.act(&states[..5], &goals[..5], 7).is_err());
+        // A damaged policy.json is refused with its name.
+        std::fs::write(dir.join(POLICY_FILE), b"{}").expect("write");
+        let e = Policy::load(&dir, &Device::Cpu).err().map(|e| e.to_string()).unwrap_or_default();
+        assert!(e.contains(POLICY_FILE), "{e}");
+    }
+}

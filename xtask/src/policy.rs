@@ -1,0 +1,255 @@
+//! `train` and `eval`: the EC-Diffuser policy on ground-truth entities (pixels come with the DLP
+//! issue).
+
+use anyhow::{Context, Result, bail};
+use candle_core::{DType, Device};
+use candle_nn::VarMap;
+use clap::{Args, ValueEnum};
+use ec_data::dataset::Dataset;
+use ec_data::env::BatchEnv;
+use ec_data::metrics::MetricsSummary;
+use ec_data::seeds::{SeedDomain, episode_seed};
+use ec_diffusion::policy::{Policy, PolicySpec, PolicySpecParts, Sampler};
+use ec_diffusion::train::{TRAINER_STATE, TrainConfig, Trainer};
+use ec_diffusion::windows::{WindowFields, Windows};
+use ec_diffusion::{Diffusion, DiffusionConfig};
+use ec_transformer::{Denoiser, seeded_var_builder};
+use indicatif::{ProgressBar, ProgressStyle};
+use std::io::Write;
+use std::path::PathBuf;
+use std::time::Instant;
+
+#[derive(Clone, Copy, Debug, ValueEnum)]
+pub enum Input {
+    /// Ground-truth entities (the paper's "ground-truth state" variant).
+    Gt,
+    /// DLP particles (needs ec-dlp).
+    Dlp,
+}
+
+#[derive(Clone, Copy, Debug, ValueEnum)]
+pub enum NetPreset {
+    Cpu,
+    Paper,
+    PaperLarge,
+}
+
+#[derive(Args, Debug)]
+pub struct TrainArgs {
+    /// Episode dataset (from `collect --policy expert`).
+    #[arg(long)]
+    pub data: PathBuf,
+    #[arg(long, value_enum, default_value = "gt")]
+    pub input: Input,
+    #[arg(long, value_enum, default_value = "cpu")]
+    pub preset: NetPreset,
+    /// Optimiser steps in total (a resumed run continues up to this).
+    #[arg(long, default_value_t = 20_000)]
+    pub steps: usize,
+    /// Policy directory (checkpoints, log.jsonl, policy.json). Resumes if it holds a checkpoint.
+    #[arg(long)]
+    pub out: PathBuf,
+    #[arg(long, default_value_t = 1000)]
+    pub checkpoint_every: usize,
+    #[arg(long, default_value_t = 100)]
+    pub log_every: usize,
+}
+
+pub fn train(a: TrainArgs) -> Result<()> {
+    if let Input::Dlp = a.input {
+        bail!("--input dlp needs DLP particles (issue 'ec-dlp' is not built yet); use --input gt");
+    }
+    let dev = Device::Cpu;
+    let ds = Dataset::open_unverified(&a.data)
+        .with_context(|| format!("opening {}", a.data.display()))?;
+    let fields = WindowFields::ground_truth();
+    let horizon = 5;
+    let data = Windows::load(&ds, &fields, horizon)
+        .with_context(|| format!("windows of {}", a.data.display()))?;
+    let states = ds.field_spec("states").context("no 'states' field")?.shape.clone();
+    let [k, f] = states[..] else { bail!("'states' has shape {states:?}, expected [K, F]") };
+    let ad = data.action_dim;
+    let mut net_cfg = match a.preset {
+        NetPreset::Cpu => ec_transformer::Config::cpu(ad, 1, k, f),
+        NetPreset::Paper => ec_transformer::Config::paper(ad, 1, k, f),
+        NetPreset::PaperLarge => ec_transformer::Config::paper_large(ad, 1, k, f),
+    };
+    net_cfg.horizon = horizon;
+    let diffusion_cfg = DiffusionConfig::paper(horizon, ad, k * f);
+    let diffusion = Diffusion::new(diffusion_cfg.clone(), &dev)?;
+    let train_cfg = TrainConfig::paper();
+    let varmap = VarMap::new();
+    let net =
+        Denoiser::new(&net_cfg, seeded_var_builder(&varmap, train_cfg.seed, DType::F32, &dev))?;
+    std::fs::create_dir_all(&a.out)?;
+    let mut trainer = if a.out.join(TRAINER_STATE).exists() {
+        let t = Trainer::load(&a.out, &varmap, &dev)?;
+        println!("resuming {} at step {}", a.out.display(), t.step);
+        t
+    } else {
+        Trainer::new(train_cfg.clone(), &varmap)?
+    };
+    let spec = PolicySpec::new(PolicySpecParts {
+        net: net_cfg,
+        diffusion: diffusion_cfg,
+        train: train_cfg,
+        fields,
+        features: data.features,
+        entity_norm: data.entity_norm.clone(),
+        action_norm: data.action_norm.clone(),
+        dataset: a.data.display().to_string(),
+        env: ds.meta().env.clone(),
+    });
+    // The log keeps only lines up to the checkpoint, so a resumed run's log matches an
+    // uninterrupted one.
+    let log_path = a.out.join("log.jsonl");
+    let kept: Vec<String> = std::fs::read_to_string(&log_path)
+        .unwrap_or_default()
+        .lines()
+        .filter(|l| {
+            serde_json::from_str::<serde_json::Value>(l)
+                .ok()
+                .and_then(|v| v["step"].as_u64())
+                .is_some_and(|s| s as usize <= trainer.step)
+        })
+        .map(str::to_string)
+        .collect();
+    ec_data::atomic::write_atomic(
+        &log_path,
+        (kept.join("\n") + if kept.is_empty() { "" } else { "\n" }).as_bytes(),
+    )?;
+    let mut log = std::fs::OpenOptions::new().append(true).create(true).open(&log_path)?;
+    println!(
+        "training on {} windows of {} ({} parameters)",
+        data.len(),
+        a.data.display(),
+        ec_transformer::num_parameters(&varmap)
+    );
+    let pb = ProgressBar::new(a.steps as u64);
+    pb.set_style(
+        ProgressStyle::with_template(
+            "train [{bar:30}] {pos}/{len} steps {per_sec} ETA {eta} {msg}",
+        )
+        .unwrap_or_else(|_| ProgressStyle::default_bar())
+        .progress_chars("=> "),
+    );
+    pb.set_position(trainer.step as u64);
+    let t0 = Instant::now();
+    let (mut acc, mut acc_a0, mut n) = (0f64, 0f64, 0usize);
+    while trainer.step < a.steps {
+        let s = trainer.train_step(&diffusion, &net, &data, &dev)?;
+        acc += s.loss as f64;
+        acc_a0 += s.a0_loss as f64;
+        n += 1;
+        if trainer.step % a.log_every == 0 {
+            let line = serde_json::json!({"step": trainer.step, "loss": acc / n as f64, "a0_loss": acc_a0 / n as f64, "seconds": t0.elapsed().as_secs_f64()});
+            writeln!(log, "{line}")?;
+            pb.set_message(format!("loss {:.4} a0 {:.4}", acc / n as f64, acc_a0 / n as f64));
+            (acc, acc_a0, n) = (0.0, 0.0, 0);
+        }
+        if trainer.step % a.checkpoint_every == 0 || trainer.step == a.steps {
+            trainer.save(&a.out)?;
+            spec.save(&a.out)?;
+        }
+        pb.set_position(trainer.step as u64);
+    }
+    trainer.save(&a.out)?;
+    spec.save(&a.out)?;
+    pb.finish();
+    println!(
+        "trained to step {} in {:.1} s; policy in {}",
+        trainer.step,
+        t0.elapsed().as_secs_f64(),
+        a.out.display()
+    );
+    Ok(())
+}
+
+#[derive(Args, Debug)]
+pub struct EvalArgs {
+    /// Policy directory (from `train`).
+    #[arg(long)]
+    pub policy: PathBuf,
+    #[command(flatten)]
+    pub env: crate::collect::EnvArgs,
+    #[arg(long, default_value_t = 96)]
+    pub episodes: usize,
+    /// Base seed of the evaluation stream (disjoint from every training-data stream).
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    #[arg(long, default_value_t = 16)]
+    pub batch: usize,
+    /// Sample with DDIM over this many steps instead of the original's DDPM.
+    #[arg(long)]
+    pub ddim: Option<usize>,
+    #[arg(long)]
+    pub json: bool,
+}
+
+pub fn eval(a: EvalArgs) -> Result<()> {
+    let dev = Device::Cpu;
+    let mut policy = Policy::load(&a.policy, &dev)?;
+    if let Some(k) = a.ddim {
+        policy.spec.sampler = Sampler::Ddim(k);
+    }
+    let cfg = a.env.config()?;
+    let batch = a.batch.clamp(1, a.episodes.max(1));
+    let mut envs = ec_sim_push::PushBatch::new(&cfg, batch)?;
+    let [k, f] = envs.entity_shape();
+    if k * f != policy.spec.diffusion.entity_dim {
+        bail!(
+            "the policy expects {} entity values, {} × {} gives {}×{} = {}",
+            policy.spec.diffusion.entity_dim,
+            cfg.task.name(),
+            cfg.num_objects,
+            k,
+            f,
+            k * f
+        );
+    }
+    let pb = ProgressBar::new(a.episodes as u64);
+    if a.json {
+        pb.set_draw_target(indicatif::ProgressDrawTarget::hidden());
+    }
+    let mut metrics = Vec::new();
+    let t0 = Instant::now();
+    let seeds: Vec<u64> =
+        (0..a.episodes as u64).map(|i| episode_seed(SeedDomain::Eval, a.seed, i)).collect();
+    for chunk in seeds.chunks(batch) {
+        if chunk.len() != envs.num_envs() {
+            envs = ec_sim_push::PushBatch::new(&cfg, chunk.len())?;
+        }
+        envs.reset(chunk)?;
+        let goals = envs.goal_entity_states();
+        for t in 0..cfg.episode_len {
+            let states = envs.entity_states();
+            let actions =
+                policy.act(&states, &goals, chunk[0] ^ (t as u64).wrapping_mul(0x9e37_79b9))?;
+            envs.step(&actions)?;
+        }
+        metrics.extend(envs.metrics());
+        pb.set_position(metrics.len() as u64);
+    }
+    pb.finish_and_clear();
+    let m = MetricsSummary::from_episodes(&metrics).context("no episodes")?;
+    let secs = t0.elapsed().as_secs_f64();
+    if a.json {
+        println!(
+            "{}",
+            serde_json::to_string_pretty(
+                &serde_json::json!({"policy": a.policy.display().to_string(), "env": cfg.task.name(), "objects": cfg.num_objects, "episodes": a.episodes, "seed": a.seed, "seconds": secs, "summary": m})
+            )?
+        );
+    } else {
+        println!(
+            "policy {} on {} × {} ({} episodes, {:.1} s):",
+            a.policy.display(),
+            cfg.task.name(),
+            cfg.num_objects,
+            a.episodes,
+            secs
+        );
+        print!("{}", m.to_table());
+    }
+    Ok(())
+}
