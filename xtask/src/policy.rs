@@ -55,6 +55,23 @@ pub struct TrainArgs {
     pub log_every: usize,
 }
 
+/// `loss.png` from `log.jsonl`: the weighted loss and the first-action loss, log scale.
+fn write_loss_plot(dir: &std::path::Path) -> Result<()> {
+    let text = std::fs::read_to_string(dir.join("log.jsonl")).unwrap_or_default();
+    let (mut loss, mut a0) = (Vec::new(), Vec::new());
+    for v in text.lines().filter_map(|l| serde_json::from_str::<serde_json::Value>(l).ok()) {
+        if let (Some(s), Some(l), Some(x)) =
+            (v["step"].as_f64(), v["loss"].as_f64(), v["a0_loss"].as_f64())
+        {
+            loss.push((s, l));
+            a0.push((s, x));
+        }
+    }
+    let img = ec_render::io::line_chart(&[("loss", loss), ("a0_loss", a0)], 640, 360, true);
+    ec_render::io::save_png(&dir.join("loss.png"), &img)?;
+    Ok(())
+}
+
 pub fn train(a: TrainArgs) -> Result<()> {
     if let Input::Dlp = a.input {
         bail!("--input dlp needs DLP particles (issue 'ec-dlp' is not built yet); use --input gt");
@@ -150,6 +167,7 @@ pub fn train(a: TrainArgs) -> Result<()> {
         if trainer.step % a.checkpoint_every == 0 || trainer.step == a.steps {
             trainer.save(&a.out)?;
             spec.save(&a.out)?;
+            write_loss_plot(&a.out)?;
         }
         pb.set_position(trainer.step as u64);
     }

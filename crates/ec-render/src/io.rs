@@ -186,6 +186,73 @@ pub fn rollout_frame(views: &[RgbImage], goal: &[RgbImage], step: usize, scale: 
     out
 }
 
+/// A line chart of one or more series `(label, points)` on a log-scale y axis when
+/// `log_y` (losses), with the y range printed at the left edge and the x range below; colours
+/// cycle through a fixed palette. Good enough to see a learning curve without another crate.
+pub fn line_chart(
+    series: &[(&str, Vec<(f64, f64)>)],
+    width: u32,
+    height: u32,
+    log_y: bool,
+) -> RgbImage {
+    let (w, h) = (width.max(64), height.max(48));
+    let mut img = RgbImage::from_pixel(w, h, Rgb([255, 255, 255]));
+    let colors = [[31, 119, 180], [255, 127, 14], [44, 160, 44], [214, 39, 40], [148, 103, 189]];
+    let ty = |y: f64| if log_y { y.max(1e-12).log10() } else { y };
+    let pts: Vec<(f64, f64)> = series
+        .iter()
+        .flat_map(|(_, p)| p.iter().copied())
+        .filter(|(x, y)| x.is_finite() && y.is_finite() && (!log_y || *y > 0.0))
+        .collect();
+    let (left, right, top, bottom) = (40u32, 8u32, 8u32, 24u32);
+    let (pw, ph) = ((w - left - right) as f64, (h - top - bottom) as f64);
+    // Axes.
+    for x in left..w - right {
+        img.put_pixel(x, h - bottom, Rgb([0, 0, 0]));
+    }
+    for y in top..=h - bottom {
+        img.put_pixel(left, y, Rgb([0, 0, 0]));
+    }
+    if pts.is_empty() {
+        return img;
+    }
+    let (x0, x1) =
+        pts.iter().fold((f64::INFINITY, f64::NEG_INFINITY), |(a, b), p| (a.min(p.0), b.max(p.0)));
+    let (y0, y1) = pts
+        .iter()
+        .fold((f64::INFINITY, f64::NEG_INFINITY), |(a, b), p| (a.min(ty(p.1)), b.max(ty(p.1))));
+    let (xs, ys) = ((x1 - x0).max(1e-12), (y1 - y0).max(1e-12));
+    let to_px = |x: f64, y: f64| {
+        (left as f64 + (x - x0) / xs * pw, top as f64 + (1.0 - (ty(y) - y0) / ys) * ph)
+    };
+    for (k, (_, p)) in series.iter().enumerate() {
+        let c = Rgb(colors[k % colors.len()]);
+        let mut prev: Option<(f64, f64)> = None;
+        for &(x, y) in
+            p.iter().filter(|(x, y)| x.is_finite() && y.is_finite() && (!log_y || *y > 0.0))
+        {
+            let q = to_px(x, y);
+            if let Some(a) = prev {
+                let n = ((q.0 - a.0).abs().max((q.1 - a.1).abs()).ceil() as usize).max(1);
+                for i in 0..=n {
+                    let f = i as f64 / n as f64;
+                    let (px, py) = (a.0 + (q.0 - a.0) * f, a.1 + (q.1 - a.1) * f);
+                    if px >= 0.0 && py >= 0.0 && (px as u32) < w && (py as u32) < h {
+                        img.put_pixel(px as u32, py as u32, c);
+                    }
+                }
+            }
+            prev = Some(q);
+        }
+    }
+    let fmt = |v: f64| if log_y { format!("{:.3}", 10f64.powf(v)) } else { format!("{v:.3}") };
+    draw_label(&mut img, 0, top, &fmt(y1), 1);
+    draw_label(&mut img, 0, h - bottom - 8, &fmt(y0), 1);
+    draw_label(&mut img, left, h - bottom + 4, &format!("{x0:.0}"), 1);
+    draw_label(&mut img, w.saturating_sub(right + 40), h - bottom + 4, &format!("{x1:.0}"), 1);
+    img
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -231,6 +298,17 @@ mod tests {
         .expect("gif decoder");
         use image::AnimationDecoder;
         assert_eq!(dec.into_frames().count(), 2);
+    }
+
+    #[test]
+    fn line_chart_draws_a_falling_curve_from_top_left_to_bottom_right() {
+        let pts: Vec<(f64, f64)> = (1..=100).map(|i| (i as f64, 1.0 / i as f64)).collect();
+        let img = line_chart(&[("loss", pts)], 200, 120, true);
+        let blue = |x: u32, y: u32| img.get_pixel(x, y).0 == [31, 119, 180];
+        let col_has_blue = |x: u32| (0..120).filter(|&y| blue(x, y)).min();
+        let start = col_has_blue(41).expect("curve at the left");
+        let end = col_has_blue(190).expect("curve at the right");
+        assert!(start < 20 && end > 90, "start row {start}, end row {end}");
     }
 
     #[test]
