@@ -271,3 +271,97 @@ pub fn eval(a: EvalArgs) -> Result<()> {
     }
     Ok(())
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use ec_sim_push::rollout::{self, Existing, PolicyKind};
+    use ec_sim_push::{PushEnvConfig, Task};
+
+    fn train_args(data: &std::path::Path, out: &std::path::Path, steps: usize) -> TrainArgs {
+        TrainArgs {
+            data: data.to_path_buf(),
+            input: Input::Gt,
+            preset: NetPreset::Cpu,
+            steps,
+            out: out.to_path_buf(),
+            checkpoint_every: 2,
+            log_every: 1,
+        }
+    }
+
+    #[test]
+    fn collect_train_resume_eval_end_to_end() {
+        let tmp = tempfile::tempdir().expect("tmp");
+        let data = tmp.path().join("demos");
+        let mut cfg = PushEnvConfig::new(Task::PushCube, 1);
+        cfg.episode_len = 6;
+        rollout::collect_dataset(
+            &cfg,
+            PolicyKind::Expert,
+            3,
+            0,
+            3,
+            &data,
+            Existing::Refuse,
+            None,
+            |_| {},
+        )
+        .expect("collect");
+        // Uninterrupted: 4 steps. Interrupted: 2 steps, then the same command to 4.
+        let (a, b) = (tmp.path().join("a"), tmp.path().join("b"));
+        train(train_args(&data, &a, 4)).expect("train a");
+        train(train_args(&data, &b, 2)).expect("train b");
+        train(train_args(&data, &b, 4)).expect("resume b");
+        let log = |d: &std::path::Path| -> Vec<(u64, f64)> {
+            std::fs::read_to_string(d.join("log.jsonl"))
+                .expect("log")
+                .lines()
+                .map(|l| serde_json::from_str::<serde_json::Value>(l).expect("json"))
+                .map(|v| (v["step"].as_u64().expect("step"), v["loss"].as_f64().expect("loss")))
+                .collect()
+        };
+        assert_eq!(log(&a), log(&b), "a resumed run logs the same losses");
+        assert_eq!(log(&a).len(), 4);
+        assert!(a.join("loss.png").exists() && a.join("policy.json").exists());
+        let args = EvalArgs {
+            policy: a.clone(),
+            env: crate::collect::EnvArgs {
+                env: crate::collect::EnvName::PushCube,
+                objects: 1,
+                num_colors: None,
+                rand_color: false,
+                episode_len: Some(3),
+            },
+            episodes: 2,
+            seed: 0,
+            batch: 2,
+            ddim: Some(2),
+            json: true,
+        };
+        eval(args).expect("eval");
+        // A policy for 1 cube refuses a 2-cube environment with a clear error.
+        let mut bad = EvalArgs { policy: a, ..eval_args_for(2) };
+        bad.json = true;
+        let e = eval(bad).err().map(|e| e.to_string()).unwrap_or_default();
+        assert!(e.contains("entity values"), "{e}");
+    }
+
+    fn eval_args_for(objects: usize) -> EvalArgs {
+        EvalArgs {
+            policy: PathBuf::new(),
+            env: crate::collect::EnvArgs {
+                env: crate::collect::EnvName::PushCube,
+                objects,
+                num_colors: None,
+                rand_color: false,
+                episode_len: Some(2),
+            },
+            episodes: 1,
+            seed: 0,
+            batch: 1,
+            ddim: None,
+            json: true,
+        }
+    }
+}
