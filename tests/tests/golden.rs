@@ -6,6 +6,7 @@
 //! `EC_UPDATE_GOLDEN=1 cargo test -p ec-integration-tests --test golden`, look at the PNGs in
 //! `assets/golden/`, and commit them.
 
+use ec_integration_tests::private_runtime_dir;
 use ec_render::io;
 use ec_render::{Renderer, RendererOptions};
 use ec_sim_push::{PushEnv, PushEnvConfig, Task};
@@ -28,15 +29,6 @@ fn scenes() -> Vec<(&'static str, ec_render::Scene)> {
         out.push((name, env.scene()));
     }
     out
-}
-
-fn private_runtime_dir() {
-    if std::env::var_os("XDG_RUNTIME_DIR").is_none() {
-        let d = std::env::temp_dir().join(format!("ec-xdg-{}", std::process::id()));
-        let _ = std::fs::create_dir_all(&d);
-        // SAFETY: set before any thread of this test reads the environment.
-        unsafe { std::env::set_var("XDG_RUNTIME_DIR", d) };
-    }
 }
 
 /// Mean absolute difference per channel value, and the fraction of values off by more than 24.

@@ -97,12 +97,7 @@ fn damaged_datasets_are_rejected_with_the_file_named() {
 
 #[test]
 fn collect_with_images_stores_every_view_of_every_step_and_the_goal() {
-    if std::env::var_os("XDG_RUNTIME_DIR").is_none() {
-        let d = std::env::temp_dir().join(format!("ec-xdg-{}", std::process::id()));
-        let _ = std::fs::create_dir_all(&d);
-        // SAFETY: set before this test starts any thread that reads the environment.
-        unsafe { std::env::set_var("XDG_RUNTIME_DIR", d) };
-    }
+    ec_integration_tests::private_runtime_dir();
     let tmp = tempfile::tempdir().expect("tempdir");
     let dir = tmp.path().join("imgs");
     let mut cfg = PushEnvConfig::new(Task::PushCube, 2);
