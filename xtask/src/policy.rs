@@ -173,6 +173,7 @@ pub fn train(a: TrainArgs) -> Result<()> {
     }
     trainer.save(&a.out)?;
     spec.save(&a.out)?;
+    write_loss_plot(&a.out)?;
     pb.finish();
     println!(
         "trained to step {} in {:.1} s; policy in {}",

@@ -114,6 +114,12 @@ fn glyph(c: char) -> Option<[u8; 5]> {
         ':' => [0, 2, 0, 2, 0],
         '/' => [1, 1, 2, 4, 4],
         '-' => [0, 0, 7, 0, 0],
+        '_' => [0, 0, 0, 0, 7],
+        'b' => [6, 5, 6, 5, 6],
+        'h' => [5, 5, 7, 5, 5],
+        'k' => [5, 5, 6, 5, 5],
+        'x' => [5, 5, 2, 5, 5],
+        'y' => [5, 5, 2, 2, 2],
         '.' => [0, 0, 0, 0, 2],
         ' ' => [0, 0, 0, 0, 0],
         _ => return None,
@@ -244,6 +250,17 @@ pub fn line_chart(
             }
             prev = Some(q);
         }
+    }
+    // Legend: a colour swatch and the series name, top right.
+    for (k, (name, _)) in series.iter().enumerate() {
+        let y = top + 2 + 10 * k as u32;
+        let x = w.saturating_sub(right + 90);
+        for dx in 0..10 {
+            for dy in 0..3 {
+                img.put_pixel(x + dx, y + 3 + dy, Rgb(colors[k % colors.len()]));
+            }
+        }
+        draw_label(&mut img, x + 14, y, name, 1);
     }
     let fmt = |v: f64| if log_y { format!("{:.3}", 10f64.powf(v)) } else { format!("{v:.3}") };
     draw_label(&mut img, 0, top, &fmt(y1), 1);
