@@ -13,6 +13,10 @@ pub enum BenchWhat {
     Env,
     /// Rendered two-view observations per second (PushCube with 3 cubes, 128 and 64 px).
     Render,
+    /// The EC-Diffuser denoiser: training step (batch 32, forward + backward + Adam) and T=5
+    /// sampling at batch 1 and 96, at the paper and CPU configurations (2 views × 24 particles
+    /// × 10 features, horizon 5), as `shared/bench/torch_ecdiffuser_ref.py` measures PyTorch.
+    Denoiser,
 }
 
 #[derive(Args, Debug)]
@@ -28,12 +32,16 @@ pub struct BenchArgs {
     /// Print JSON instead of a table.
     #[arg(long)]
     pub json: bool,
+    /// `bench denoiser`: which configurations (paper, cpu).
+    #[arg(long, value_delimiter = ',', default_value = "cpu")]
+    pub configs: Vec<String>,
 }
 
 pub fn bench(a: BenchArgs) -> Result<()> {
     match a.what {
         BenchWhat::Env => bench_env(&a),
         BenchWhat::Render => bench_render(&a),
+        BenchWhat::Denoiser => bench_denoiser(&a),
     }
 }
 
@@ -145,4 +153,118 @@ fn bench_render(a: &BenchArgs) -> Result<()> {
         }
     }
     Ok(())
+}
+
+fn bench_denoiser(a: &BenchArgs) -> Result<()> {
+    use candle_core::{DType, Device, Tensor};
+    use ec_diffusion::train::{TrainConfig, Trainer};
+    let dev = Device::Cpu;
+    let iters = a.steps.clamp(1, 20);
+    let mut rows = Vec::new();
+    for name in &a.configs {
+        let cfg = match name.as_str() {
+            "paper" => ec_transformer::Config::paper(3, 2, 24, 10),
+            "cpu" => ec_transformer::Config::cpu(3, 2, 24, 10),
+            other => bail!("unknown denoiser config '{other}': expected paper or cpu"),
+        };
+        let varmap = candle_nn::VarMap::new();
+        let net = ec_transformer::Denoiser::new(
+            &cfg,
+            ec_transformer::seeded_var_builder(&varmap, 0, DType::F32, &dev),
+        )?;
+        let diffusion = ec_diffusion::Diffusion::new(
+            ec_diffusion::DiffusionConfig::paper(cfg.horizon, 3, 480),
+            &dev,
+        )?;
+        // One training step = one batch of 32 (the PyTorch reference's unit), no accumulation.
+        let tcfg = TrainConfig { accumulate: 1, ..TrainConfig::paper() };
+        let mut trainer = Trainer::new(tcfg, &varmap)?;
+        let data = synthetic_windows(cfg.horizon)?;
+        trainer.train_step(&diffusion, &net, &data, &dev)?; // warm-up
+        let t0 = Instant::now();
+        for _ in 0..iters {
+            trainer.train_step(&diffusion, &net, &data, &dev)?;
+        }
+        let train_s = t0.elapsed().as_secs_f64() / iters as f64;
+        let mut sample = Vec::new();
+        for b in [1usize, 96] {
+            let state = Tensor::zeros((b, 480), DType::F32, &dev)?;
+            diffusion.sample_ddpm(&net, &state, &state, 0)?; // warm-up
+            let n = if b == 1 { iters } else { iters.min(2) };
+            let t0 = Instant::now();
+            for k in 0..n {
+                std::hint::black_box(diffusion.sample_ddpm(&net, &state, &state, k as u64)?);
+            }
+            sample.push(t0.elapsed().as_secs_f64() / n as f64);
+        }
+        rows.push(serde_json::json!({
+            "config": name, "params": ec_transformer::num_parameters(&varmap),
+            "train_step_s": train_s, "sample_b1_s": sample[0], "sample_b96_s": sample[1],
+            "threads": rayon::current_num_threads(),
+        }));
+    }
+    if a.json {
+        println!("{}", serde_json::to_string_pretty(&rows)?);
+    } else {
+        println!(
+            "denoiser, 2 views × 24 particles × 10 features, horizon 5 (245 tokens), batch 32"
+        );
+        println!(
+            "{:<8} {:>11} {:>14} {:>16} {:>17}",
+            "config", "params", "train step s", "sample T=5 b1 s", "sample T=5 b96 s"
+        );
+        for r in &rows {
+            println!(
+                "{:<8} {:>11} {:>14.3} {:>16.3} {:>17.3}",
+                r["config"].as_str().unwrap_or("?"),
+                r["params"].as_u64().unwrap_or(0),
+                r["train_step_s"].as_f64().unwrap_or(0.0),
+                r["sample_b1_s"].as_f64().unwrap_or(0.0),
+                r["sample_b96_s"].as_f64().unwrap_or(0.0)
+            );
+        }
+    }
+    Ok(())
+}
+
+/// A small in-memory dataset of random particle windows for the denoiser benchmark.
+fn synthetic_windows(horizon: usize) -> Result<ec_diffusion::windows::Windows> {
+    use ec_data::dataset::{DatasetSpec, DatasetWriter, EpisodeRecord, FieldSpec};
+    use rand::{Rng, SeedableRng};
+    let dir = std::env::temp_dir().join(format!("ec-bench-windows-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    let spec = DatasetSpec {
+        env: serde_json::Value::Null,
+        policy: "synthetic".into(),
+        seed: 0,
+        max_len: 20,
+        episodes_per_shard: 8,
+        fields: vec![
+            FieldSpec::step_f32("particles", vec![48, 10]),
+            FieldSpec::episode_f32("goal_particles", vec![48, 10]),
+            FieldSpec::step_f32("actions", vec![3]),
+        ],
+        extra: serde_json::Value::Null,
+    };
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(0);
+    let mut w = DatasetWriter::create(&dir, spec)?;
+    for e in 0..8u64 {
+        let mut v = |n: usize| (0..n).map(|_| rng.random_range(-1.0f32..1.0)).collect::<Vec<f32>>();
+        w.push(
+            EpisodeRecord::new(e, 20, true)
+                .with("particles", v(20 * 480))
+                .with("goal_particles", v(480))
+                .with("actions", v(60)),
+        )?;
+    }
+    w.finish()?;
+    let ds = ec_data::dataset::Dataset::open(&dir)?;
+    let fields = ec_diffusion::windows::WindowFields {
+        entities: "particles".into(),
+        goal: "goal_particles".into(),
+        actions: "actions".into(),
+    };
+    let out = ec_diffusion::windows::Windows::load(&ds, &fields, horizon)?;
+    let _ = std::fs::remove_dir_all(&dir);
+    Ok(out)
 }

@@ -193,7 +193,7 @@ impl Diffusion {
         let mut x = self.apply_conditioning(&Self::normal(shape, &mut rng, dev)?, state, goal)?;
         let s = &self.schedule;
         for i in (0..s.steps).rev() {
-            let x0_hat = net.forward(&x, &self.step_tensor(i, b, dev)?)?;
+            let x0_hat = net.forward(&x, &self.step_tensor(i, b, dev)?)?.detach();
             let mean = ((x0_hat * s.posterior_mean_coef1[i])? + (&x * s.posterior_mean_coef2[i])?)?;
             x = if i > 0 {
                 let sd = (0.5 * s.posterior_log_variance_clipped[i]).exp();
@@ -201,7 +201,9 @@ impl Diffusion {
             } else {
                 mean
             };
-            x = self.apply_conditioning(&x, state, goal)?;
+            // Sampling needs no gradient: detaching drops the op graph, which otherwise keeps
+            // every intermediate of every step alive (tens of GB at batch 96).
+            x = self.apply_conditioning(&x, state, goal)?.detach();
         }
         Ok(x)
     }
@@ -234,7 +236,7 @@ impl Diffusion {
             (0..steps).map(|k| (last * (m - k) + m / 2) / m).collect()
         };
         for (k, &t) in ts.iter().enumerate() {
-            let x0_hat = net.forward(&x, &self.step_tensor(t, b, dev)?)?;
+            let x0_hat = net.forward(&x, &self.step_tensor(t, b, dev)?)?.detach();
             let a_t = s.alphas_cumprod[t];
             let eps = ((&x - (&x0_hat * a_t.sqrt())?)? / (1.0 - a_t).sqrt())?;
             x = match ts.get(k + 1) {
@@ -244,7 +246,7 @@ impl Diffusion {
                 }
                 None => x0_hat,
             };
-            x = self.apply_conditioning(&x, state, goal)?;
+            x = self.apply_conditioning(&x, state, goal)?.detach();
         }
         Ok(x)
     }
