@@ -29,41 +29,28 @@ pub enum Sampler {
     Ddim(usize),
 }
 
-/// Everything needed to rebuild a policy, saved beside its weights.
+/// Everything needed to rebuild a policy, saved beside its weights: the format fields, the
+/// sampler, and the model description ([`PolicySpecParts`], flattened into the same JSON object
+/// and reachable directly through `Deref`).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct PolicySpec {
     pub format: String,
     pub version: u32,
-    pub net: ec_transformer::Config,
-    pub diffusion: DiffusionConfig,
-    pub train: TrainConfig,
-    pub fields: WindowFields,
-    /// Features per entity (the entity normaliser's dimension).
-    pub features: usize,
-    pub entity_norm: LimitsNormalizer,
-    pub action_norm: LimitsNormalizer,
-    /// The dataset the policy was trained on and its environment config, for the record.
-    pub dataset: String,
-    pub env: serde_json::Value,
     pub sampler: Sampler,
+    #[serde(flatten)]
+    pub parts: PolicySpecParts,
+}
+
+impl std::ops::Deref for PolicySpec {
+    type Target = PolicySpecParts;
+    fn deref(&self) -> &PolicySpecParts {
+        &self.parts
+    }
 }
 
 impl PolicySpec {
     pub fn new(parts: PolicySpecParts) -> Self {
-        Self {
-            format: POLICY_FORMAT.into(),
-            version: 1,
-            net: parts.net,
-            diffusion: parts.diffusion,
-            train: parts.train,
-            fields: parts.fields,
-            features: parts.features,
-            entity_norm: parts.entity_norm,
-            action_norm: parts.action_norm,
-            dataset: parts.dataset,
-            env: parts.env,
-            sampler: Sampler::Ddpm,
-        }
+        Self { format: POLICY_FORMAT.into(), version: 1, sampler: Sampler::Ddpm, parts }
     }
 
     /// Writes `dir/policy.json` atomically.
@@ -97,15 +84,18 @@ impl PolicySpec {
     }
 }
 
-/// The pieces of a [`PolicySpec`] (so callers do not set the format fields).
+/// The model description of a policy: its configs, normalisers and provenance.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct PolicySpecParts {
     pub net: ec_transformer::Config,
     pub diffusion: DiffusionConfig,
     pub train: TrainConfig,
     pub fields: WindowFields,
+    /// Features per entity (the entity normaliser's dimension).
     pub features: usize,
     pub entity_norm: LimitsNormalizer,
     pub action_norm: LimitsNormalizer,
+    /// The dataset the policy was trained on and its environment config, for the record.
     pub dataset: String,
     pub env: serde_json::Value,
 }
