@@ -38,6 +38,8 @@ enum Cmd {
 }
 
 fn main() -> anyhow::Result<()> {
+    // Before any thread starts: the renderer's Vulkan driver wants a runtime directory.
+    ec_render::private_runtime_dir();
     let cli = Cli::parse();
     match cli.cmd {
         Cmd::Collect(a) => collect::collect(a),

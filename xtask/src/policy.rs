@@ -8,7 +8,7 @@ use clap::{Args, ValueEnum};
 use ec_data::dataset::Dataset;
 use ec_data::env::BatchEnv;
 use ec_data::metrics::MetricsSummary;
-use ec_data::seeds::{SeedDomain, episode_seed};
+use ec_data::seeds::SeedDomain;
 use ec_diffusion::policy::{Policy, PolicySpec, PolicySpecParts, Sampler};
 use ec_diffusion::train::{TRAINER_STATE, TrainConfig, Trainer};
 use ec_diffusion::windows::{WindowFields, Windows};
@@ -232,8 +232,7 @@ pub fn eval(a: EvalArgs) -> Result<()> {
     }
     let mut metrics = Vec::new();
     let t0 = Instant::now();
-    let seeds: Vec<u64> =
-        (0..a.episodes as u64).map(|i| episode_seed(SeedDomain::Eval, a.seed, i)).collect();
+    let seeds = ec_sim_push::rollout::seeds_for(SeedDomain::Eval, a.seed, a.episodes);
     for chunk in seeds.chunks(batch) {
         if chunk.len() != envs.num_envs() {
             envs = ec_sim_push::PushBatch::new(&cfg, chunk.len())?;

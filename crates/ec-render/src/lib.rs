@@ -10,5 +10,22 @@ pub mod io;
 pub mod renderer;
 
 pub use camera::Camera;
+
+/// Points `XDG_RUNTIME_DIR` at a private directory when it is unset: Mesa's lavapipe warns
+/// without one. Call it before creating a renderer, while no other thread reads the environment
+/// (at the start of `main` or of a test); it acts once per process.
+pub fn private_runtime_dir() {
+    static ONCE: std::sync::Once = std::sync::Once::new();
+    ONCE.call_once(|| {
+        if std::env::var_os("XDG_RUNTIME_DIR").is_none() {
+            let dir = std::env::temp_dir().join(format!("ec-render-xdg-{}", std::process::id()));
+            if std::fs::create_dir_all(&dir).is_ok() {
+                // SAFETY: runs once; callers invoke it before threads that read the environment
+                // exist, and concurrent callers block in `call_once` until it returns.
+                unsafe { std::env::set_var("XDG_RUNTIME_DIR", &dir) };
+            }
+        }
+    });
+}
 pub use ec_data::scene::{Rgb, Scene, SceneBox, SceneRenderer};
 pub use renderer::{RenderError, Renderer, RendererOptions};

@@ -1,26 +1,13 @@
 //! GPU tests of the renderer (run on Mesa's CPU rasterisers: GL llvmpipe, Vulkan lavapipe).
 
-use std::sync::Once;
-
 use ec_render::{Camera, RenderError, Renderer, RendererOptions, Scene, SceneBox, SceneRenderer};
 use glam::{Quat, Vec3};
 
 const R: u32 = 64;
 const BACKGROUND: [u8; 3] = [51, 51, 51]; // clear colour 0.2
 
-/// lavapipe warns without `XDG_RUNTIME_DIR`; give it a private directory. Every test calls this
-/// before creating a renderer, so the variable is set before any thread reads the environment.
 fn setup() {
-    static ONCE: Once = Once::new();
-    ONCE.call_once(|| {
-        if std::env::var_os("XDG_RUNTIME_DIR").is_none() {
-            let dir = std::env::temp_dir().join(format!("ec-render-xdg-{}", std::process::id()));
-            std::fs::create_dir_all(&dir).expect("creating a private XDG_RUNTIME_DIR");
-            // SAFETY: runs once, before any renderer (the only reader here) exists; other tests
-            // block in `call_once` until it returns.
-            unsafe { std::env::set_var("XDG_RUNTIME_DIR", &dir) };
-        }
-    });
+    ec_render::private_runtime_dir();
 }
 
 fn renderer(opts: RendererOptions) -> Renderer {
