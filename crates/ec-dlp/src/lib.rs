@@ -1,6 +1,10 @@
-//! Deep Latent Particles (DLPv2) in candle (skeleton).
+//! Deep Latent Particles (DLPv2, Daniel & Tamar 2023) in candle, as ECRL / EC-Diffuser use it
+//! (spec `dlp-spec.md`): the unsupervised VAE that turns an image into particles
+//! `[pos(2), scale logit(2), depth(1), features(n), transparency(1)]` and decodes them back.
 //!
-//! Planned (issue "ec-dlp", spec `dlp-spec.md`): the unsupervised VAE that turns each image
-//! into particles `[pos(2), scale logit(2), depth(1), features(n), transparency(1)]` and decodes
-//! particles back to images; its losses, trainer and the `encode` verb that adds a `particles`
-//! group to an episode dataset. Nothing is implemented yet.
+//! - [`sampler`]: the differentiable separable bilinear sampler (glimpses, pasting, ×2 upsampling).
+//! - [`special`]: lgamma / digamma from differentiable ops, the Beta KL, Beta sampling with
+//!   implicit reparameterisation gradients.
+
+pub mod sampler;
+pub mod special;
