@@ -5,6 +5,19 @@
 //! - [`sampler`]: the differentiable separable bilinear sampler (glimpses, pasting, ×2 upsampling).
 //! - [`special`]: lgamma / digamma from differentiable ops, the Beta KL, Beta sampling with
 //!   implicit reparameterisation gradients.
+//! - [`config`]: `Config` with the `paper` and `cpu` presets.
+//! - [`nn`]: ConvBlock, KeyPointCNN, MLPs with the original initialisation.
+//! - [`model`]: prior, encoders, decoders, compositing; deterministic encoding.
+//! - [`loss`]: the ELBO with its warm-up and noisy phases.
 
+pub mod config;
+pub mod loss;
+pub mod model;
+pub mod nn;
 pub mod sampler;
+pub mod seeded;
 pub mod special;
+
+pub use config::Config;
+pub use model::{Dlp, Output, Phase};
+pub use seeded::seeded_var_builder;

@@ -1,0 +1,53 @@
+//! Times a training step (forward + backward) and deterministic encoding at a preset:
+//! `cargo run --release -p ec-dlp --example dlp_step -- cpu [batch]`.
+
+use candle_core::{DType, Device, Tensor};
+use candle_nn::VarMap;
+use ec_dlp::{Config, Dlp, Phase, loss::elbo, seeded_var_builder};
+use rand::SeedableRng;
+use std::time::Instant;
+
+fn main() -> candle_core::Result<()> {
+    let args: Vec<String> = std::env::args().collect();
+    let mut cfg = Config::preset(args.get(1).map_or("cpu", |s| s.as_str()))
+        .map_err(candle_core::Error::msg)?;
+    if let Some(b) = args.get(2) {
+        cfg.batch = b.parse().map_err(candle_core::Error::wrap)?;
+    }
+    let dev = Device::Cpu;
+    let vm = VarMap::new();
+    let model = Dlp::new(&cfg, seeded_var_builder(&vm, 0, DType::F32, &dev))?;
+    let n: usize = vm.all_vars().iter().map(|v| v.elem_count()).sum();
+    println!("params {n}");
+    let r = cfg.image_size;
+    let x = Tensor::rand(0f32, 1.0, (cfg.batch, 3, r, r), &dev)?;
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(0);
+    for phase in [Phase { warmup: true, noisy: true }, Phase::NORMAL] {
+        for it in 0..4 {
+            let t0 = Instant::now();
+            let o = model.forward(&x, phase, Some(&mut rng))?;
+            let l = elbo(&cfg, &x, &o, phase)?;
+            let t1 = Instant::now();
+            let g = l.total.backward()?;
+            let t2 = Instant::now();
+            drop(g);
+            if it > 0 {
+                println!(
+                    "{phase:?} batch {}: fwd {:.0} ms, bwd {:.0} ms, step {:.0} ms",
+                    cfg.batch,
+                    (t1 - t0).as_secs_f64() * 1e3,
+                    (t2 - t1).as_secs_f64() * 1e3,
+                    (t2 - t0).as_secs_f64() * 1e3
+                );
+            }
+        }
+    }
+    let t0 = Instant::now();
+    let reps = 3;
+    for _ in 0..reps {
+        model.encode(&x)?;
+    }
+    let dt = t0.elapsed().as_secs_f64();
+    println!("encode: {:.1} images/s", (reps * cfg.batch) as f64 / dt);
+    Ok(())
+}

@@ -1,0 +1,315 @@
+//! DLP configuration (dlp-spec §1) with the presets `paper` (ECRL's 128×128 checkpoints) and
+//! `cpu` (64×64, lean networks for training on two CPU cores).
+
+use serde::{Deserialize, Serialize};
+
+/// Every knob of the model, its losses and its optimisation. Serialised beside each
+/// checkpoint so a checkpoint describes itself.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Config {
+    /// Square input side in pixels (RGB in [0, 1]).
+    pub image_size: usize,
+    /// Side of the prior's non-overlapping patches; one proposal per patch.
+    pub patch_size: usize,
+    /// L: lowest-variance proposals kept by the prior.
+    pub n_kp_prior: usize,
+    /// M: posterior particles (the first M of the L proposals).
+    pub n_kp_enc: usize,
+    /// Glimpse side S in pixels (= round(anchor_s · (image_size − 1))).
+    pub glimpse_size: usize,
+    /// n: visual features per particle.
+    pub features_dim: usize,
+    /// n_bg: background latent size.
+    pub bg_features_dim: usize,
+    /// Prior patch CNN channels; every stage after the first halves the resolution.
+    pub prior_channels: Vec<usize>,
+    /// Channels of the attribute and features encoders' glimpse CNNs.
+    pub particle_channels: Vec<usize>,
+    /// Keymap channels of the glimpse CNNs (32 in the original).
+    pub particle_keymap: usize,
+    /// Projection width after the glimpse CNN (128).
+    pub particle_proj: usize,
+    /// Backbone MLP widths after the projection ((256, 128)).
+    pub particle_hidden: Vec<usize>,
+    /// Particle decoder: fc hidden width (256), channels at 8×8 (32), conv widths (64, 32).
+    pub decoder_fc: usize,
+    pub decoder_in_ch: usize,
+    pub decoder_channels: [usize; 2],
+    /// Background encoder CNN channels ((32, 64, 128)) and its MLP widths ((256, 128)).
+    pub bg_channels: Vec<usize>,
+    pub bg_hidden: Vec<usize>,
+    /// Background decoder FCToCNN MLP widths ((64, 128, 256, 512)).
+    pub bg_fc: Vec<usize>,
+    /// Prior std of keypoints (1.0), offsets (0.2), scales (0.3).
+    pub sigma: f64,
+    pub offset_std: f64,
+    pub scale_std: f64,
+    /// Beta prior of the transparency (0.1, 0.1).
+    pub obj_on_alpha: f64,
+    pub obj_on_beta: f64,
+    pub beta_kl: f64,
+    pub beta_rec: f64,
+    /// Fixed weight on the feature and background KLs (0.001).
+    pub kl_balance: f64,
+    pub lr: f64,
+    pub adam_eps: f64,
+    /// Learning-rate decay per epoch (StepLR, step 1).
+    pub lr_gamma: f64,
+    pub batch: usize,
+    /// Epochs with glimpse-level reconstruction (1) and with noisy scales/alphas (2).
+    pub warmup_epochs: usize,
+    pub noisy_epochs: usize,
+    /// Noise std on the scale logit during noisy epochs (0.3) and on alphas (0.1).
+    pub noisy_scale_std: f64,
+    pub noisy_alpha_std: f64,
+}
+
+impl Config {
+    /// ECRL's `dlp_push_5C/6C` configuration (dlp-spec §1).
+    pub fn paper() -> Self {
+        Self {
+            image_size: 128,
+            patch_size: 16,
+            n_kp_prior: 32,
+            n_kp_enc: 24,
+            glimpse_size: 32,
+            features_dim: 4,
+            bg_features_dim: 1,
+            prior_channels: vec![16, 32, 64],
+            particle_channels: vec![16, 32, 64],
+            particle_keymap: 32,
+            particle_proj: 128,
+            particle_hidden: vec![256, 128],
+            decoder_fc: 256,
+            decoder_in_ch: 32,
+            decoder_channels: [64, 32],
+            bg_channels: vec![32, 64, 128],
+            bg_hidden: vec![256, 128],
+            bg_fc: vec![64, 128, 256, 512],
+            sigma: 1.0,
+            offset_std: 0.2,
+            scale_std: 0.3,
+            obj_on_alpha: 0.1,
+            obj_on_beta: 0.1,
+            beta_kl: 0.1,
+            beta_rec: 1.0,
+            kl_balance: 0.001,
+            lr: 2e-4,
+            adam_eps: 1e-4,
+            lr_gamma: 0.95,
+            batch: 64,
+            warmup_epochs: 1,
+            noisy_epochs: 2,
+            noisy_scale_std: 0.3,
+            noisy_alpha_std: 0.1,
+        }
+    }
+
+    /// 64×64 for two CPU cores. At 64 px a cube is 4–6 px wide, so:
+    /// - patch 8 (64 proposals, as the paper's 8×8 grid), with one stride-2 prior stage so
+    ///   the heatmap is still 4×4 per patch;
+    /// - glimpse 16 = round(0.25 · 63) (the paper's anchor 0.25), about 3× a cube: room for
+    ///   the offsets the encoder predicts and a little context;
+    /// - L = 24, M = 12: up to 6 cubes plus a few particles for the arm, with the 50% margin
+    ///   the paper's 24 particles leave for 6 cubes;
+    /// - networks about 4× narrower than the paper's (candle's conv backward on CPU is
+    ///   15–20× slower than PyTorch's).
+    pub fn cpu() -> Self {
+        Self {
+            image_size: 64,
+            patch_size: 8,
+            n_kp_prior: 24,
+            n_kp_enc: 12,
+            glimpse_size: 16,
+            prior_channels: vec![8, 16],
+            particle_channels: vec![8, 16, 32],
+            particle_keymap: 16,
+            particle_proj: 64,
+            particle_hidden: vec![128, 64],
+            decoder_fc: 128,
+            decoder_in_ch: 16,
+            decoder_channels: [32, 16],
+            bg_channels: vec![8, 16, 32],
+            bg_hidden: vec![128, 64],
+            bg_fc: vec![32, 64, 128],
+            batch: 16,
+            ..Self::paper()
+        }
+    }
+
+    /// A preset by name (`paper`, `cpu`).
+    pub fn preset(name: &str) -> Result<Self, String> {
+        match name {
+            "paper" => Ok(Self::paper()),
+            "cpu" => Ok(Self::cpu()),
+            _ => Err(format!("unknown DLP preset '{name}' (known: paper, cpu)")),
+        }
+    }
+
+    /// Glimpse size as a fraction of the image side (anchor_s).
+    pub fn anchor_s(&self) -> f64 {
+        self.glimpse_size as f64 / self.image_size as f64
+    }
+
+    /// Patches per side of the prior grid.
+    pub fn patches_per_side(&self) -> usize {
+        self.image_size / self.patch_size
+    }
+
+    /// Side of the prior heatmap of one patch.
+    pub fn prior_heatmap(&self) -> usize {
+        self.patch_size >> (self.prior_channels.len() - 1)
+    }
+
+    /// Side of the glimpse CNN's heatmap.
+    pub fn particle_heatmap(&self) -> usize {
+        self.glimpse_size >> (self.particle_channels.len() - 1)
+    }
+
+    /// Side of the background CNN's heatmap.
+    pub fn bg_heatmap(&self) -> usize {
+        self.image_size >> (self.bg_channels.len() - 1)
+    }
+
+    /// Decoder upsampling stages from 8×8 to the glimpse size.
+    pub fn decoder_ups(&self) -> usize {
+        (self.glimpse_size / 8).trailing_zeros() as usize
+    }
+
+    /// Channels of the background feature map (max(M, 8)).
+    pub fn bg_map_ch(&self) -> usize {
+        self.n_kp_enc.max(8)
+    }
+
+    /// Length of the exported particle vector: 6 + n.
+    pub fn particle_dim(&self) -> usize {
+        6 + self.features_dim
+    }
+
+    /// Checks every constraint with an error that says what to change.
+    pub fn validate(&self) -> Result<(), String> {
+        let pow2 = |v: usize| v.is_power_of_two();
+        let err = |m: String| Err(m);
+        if self.image_size < 16 || !pow2(self.image_size) {
+            return err(format!("image_size must be a power of two ≥ 16, got {}", self.image_size));
+        }
+        if self.patch_size == 0 || !self.image_size.is_multiple_of(self.patch_size) {
+            return err(format!(
+                "patch_size must divide image_size {}, got {}",
+                self.image_size, self.patch_size
+            ));
+        }
+        let n_patches = self.patches_per_side().pow(2);
+        if self.n_kp_prior == 0 || self.n_kp_prior > n_patches {
+            return err(format!(
+                "n_kp_prior (L) must be in 1..={n_patches} (one proposal per patch), got {}",
+                self.n_kp_prior
+            ));
+        }
+        if self.n_kp_enc == 0 || self.n_kp_enc > self.n_kp_prior {
+            return err(format!(
+                "n_kp_enc (M) must be in 1..=n_kp_prior ({}), got {}",
+                self.n_kp_prior, self.n_kp_enc
+            ));
+        }
+        if self.glimpse_size < 8 || !pow2(self.glimpse_size) || self.glimpse_size > self.image_size
+        {
+            return err(format!(
+                "glimpse_size must be a power of two in 8..=image_size, got {}",
+                self.glimpse_size
+            ));
+        }
+        for (name, ch, side) in [
+            ("prior_channels", &self.prior_channels, self.patch_size),
+            ("particle_channels", &self.particle_channels, self.glimpse_size),
+            ("bg_channels", &self.bg_channels, self.image_size),
+        ] {
+            if ch.is_empty() || ch.contains(&0) {
+                return err(format!("{name} must be non-empty and positive, got {ch:?}"));
+            }
+            let stages = ch.len() - 1;
+            if side >> stages == 0 || !side.is_multiple_of(1 << stages) {
+                return err(format!(
+                    "{name} {ch:?}: {stages} stride-2 stages do not divide the input side {side}"
+                ));
+            }
+        }
+        if self.bg_heatmap() != self.image_size / 4 {
+            return err(format!(
+                "bg_channels must have 3 entries (the decoder upsamples ×4), got {:?}",
+                self.bg_channels
+            ));
+        }
+        if self.image_size / 4 < 8 {
+            return err(format!("image_size/4 must be ≥ 8, got {}", self.image_size / 4));
+        }
+        if self.features_dim == 0 || self.bg_features_dim == 0 {
+            return err("features_dim and bg_features_dim must be ≥ 1".into());
+        }
+        if self.particle_hidden.is_empty() || self.bg_hidden.is_empty() || self.bg_fc.is_empty() {
+            return err("particle_hidden, bg_hidden and bg_fc must be non-empty".into());
+        }
+        let pos = [
+            ("sigma", self.sigma),
+            ("offset_std", self.offset_std),
+            ("scale_std", self.scale_std),
+            ("obj_on_alpha", self.obj_on_alpha),
+            ("obj_on_beta", self.obj_on_beta),
+            ("lr", self.lr),
+            ("adam_eps", self.adam_eps),
+            ("lr_gamma", self.lr_gamma),
+        ];
+        for (name, v) in pos {
+            if !(v.is_finite() && v > 0.0) {
+                return err(format!("{name} must be finite and > 0, got {v}"));
+            }
+        }
+        if self.batch == 0 {
+            return err("batch must be ≥ 1".into());
+        }
+        if self.noisy_epochs < self.warmup_epochs {
+            return err(format!(
+                "noisy_epochs ({}) must be ≥ warmup_epochs ({}): warm-up epochs are noisy",
+                self.noisy_epochs, self.warmup_epochs
+            ));
+        }
+        Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn presets_are_valid_and_follow_the_spec() {
+        let p = Config::paper();
+        p.validate().expect("paper");
+        assert_eq!((p.patches_per_side(), p.prior_heatmap(), p.particle_heatmap()), (8, 4, 8));
+        assert_eq!(
+            (p.decoder_ups(), p.bg_heatmap(), p.bg_map_ch(), p.particle_dim()),
+            (2, 32, 24, 10)
+        );
+        assert_eq!(p.glimpse_size, (0.25f64 * 127.0).round() as usize);
+        let c = Config::cpu();
+        c.validate().expect("cpu");
+        assert_eq!((c.patches_per_side(), c.prior_heatmap(), c.particle_heatmap()), (8, 4, 4));
+        assert_eq!(c.glimpse_size, (0.25f64 * 63.0).round() as usize);
+        let json = serde_json::to_string(&c).expect("json");
+        assert_eq!(serde_json::from_str::<Config>(&json).expect("parse"), c);
+    }
+
+    #[test]
+    fn invalid_configs_say_what_is_wrong() {
+        let mut c = Config::cpu();
+        c.n_kp_enc = 30;
+        assert!(c.validate().expect_err("M > L").contains("n_kp_enc"));
+        let mut c = Config::cpu();
+        c.patch_size = 7;
+        assert!(c.validate().expect_err("patch").contains("patch_size"));
+        let mut c = Config::paper();
+        c.glimpse_size = 24;
+        assert!(c.validate().expect_err("glimpse").contains("glimpse_size"));
+        assert!(Config::preset("gpu").expect_err("preset").contains("known: paper, cpu"));
+    }
+}

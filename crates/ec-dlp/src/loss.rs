@@ -1,0 +1,150 @@
+//! The ELBO of ECRL's `ObjectDLP.calc_elbo` (dlp-spec §10).
+
+use crate::config::Config;
+use crate::model::{Output, Phase};
+use crate::special::beta_kl;
+use candle_core::{Result, Tensor};
+use serde::{Deserialize, Serialize};
+
+/// The loss terms, as tensors (`total` is what trains).
+pub struct Loss {
+    pub total: Tensor,
+    pub rec: Tensor,
+    pub chamfer: Tensor,
+    pub offset: Tensor,
+    pub scale: Tensor,
+    pub depth: Tensor,
+    pub obj_on: Tensor,
+    pub features: Tensor,
+    pub bg: Tensor,
+}
+
+/// The loss terms as numbers (the JSONL log).
+#[derive(Debug, Clone, Copy, Default, PartialEq, Serialize, Deserialize)]
+pub struct LossValues {
+    pub total: f32,
+    pub rec: f32,
+    pub chamfer: f32,
+    pub offset: f32,
+    pub scale: f32,
+    pub depth: f32,
+    pub obj_on: f32,
+    pub features: f32,
+    pub bg: f32,
+}
+
+impl Loss {
+    pub fn values(&self) -> Result<LossValues> {
+        let v = |t: &Tensor| t.to_scalar::<f32>();
+        Ok(LossValues {
+            total: v(&self.total)?,
+            rec: v(&self.rec)?,
+            chamfer: v(&self.chamfer)?,
+            offset: v(&self.offset)?,
+            scale: v(&self.scale)?,
+            depth: v(&self.depth)?,
+            obj_on: v(&self.obj_on)?,
+            features: v(&self.features)?,
+            bg: v(&self.bg)?,
+        })
+    }
+}
+
+impl LossValues {
+    /// Running sum helper.
+    pub fn add_scaled(&mut self, o: &LossValues, w: f32) {
+        self.total += w * o.total;
+        self.rec += w * o.rec;
+        self.chamfer += w * o.chamfer;
+        self.offset += w * o.offset;
+        self.scale += w * o.scale;
+        self.depth += w * o.depth;
+        self.obj_on += w * o.obj_on;
+        self.features += w * o.features;
+        self.bg += w * o.bg;
+    }
+}
+
+/// Σ KL(N(mu, e^lv) ‖ N(mu_p, e^lv_p)) over all elements.
+pub fn gauss_kl_sum(mu: &Tensor, lv: &Tensor, mu_p: f64, lv_p: f64) -> Result<Tensor> {
+    // −½(1 + lv − lv_p − e^lv/e^lv_p − (mu − mu_p)²/e^lv_p)
+    let inv = (-lv_p).exp();
+    let t = ((((lv - lv_p)? + 1.0)? - (lv.exp()? * inv)?)? - ((mu - mu_p)?.sqr()? * inv)?)?;
+    t.sum_all()? * -0.5
+}
+
+/// Chamfer-KL between posterior means `mu` `[B, M, 2]` and prior proposals `kp` `[B, L, 2]`
+/// (detached here), averaged over the batch.
+pub fn chamfer_kl(mu: &Tensor, kp: &Tensor, sigma: f64) -> Result<Tensor> {
+    let b = mu.dim(0)?;
+    let d = mu.unsqueeze(2)?.broadcast_sub(&kp.detach().unsqueeze(1)?)?; // [B, M, L, 2]
+    let p = (d.sqr()?.sum(3)? * (0.5 / (sigma * sigma)))?; // [B, M, L]
+    let fwd = p.min(1)?.sum_all()?; // Σ_j min_i
+    let rev = p.min(2)?.sum_all()?; // Σ_i min_j
+    (fwd + rev)? / b as f64
+}
+
+/// The ELBO of one forward pass on images `x` `[B, 3, H, W]`.
+pub fn elbo(cfg: &Config, x: &Tensor, o: &Output, phase: Phase) -> Result<Loss> {
+    let b = x.dim(0)? as f64;
+    let m = cfg.n_kp_enc as f64;
+    let rec = if phase.warmup {
+        ((&o.glimpses - &o.dec_rgb)?.sqr()?.sum_all()? / (b * m))?
+    } else {
+        ((x - &o.rec)?.sqr()?.sum_all()? / b)?
+    };
+    let chamfer = chamfer_kl(&o.mu, &o.kp_p, cfg.sigma)?;
+    let offset = (gauss_kl_sum(&o.mu_off, &o.lv_off, 0.0, (cfg.offset_std.powi(2)).ln())? / b)?;
+    let s_prior = 0.75 * cfg.anchor_s();
+    let mu_scale_prior = (s_prior / (1.0 - s_prior + 1e-5)).ln();
+    let scale =
+        (gauss_kl_sum(&o.mu_s, &o.lv_s, mu_scale_prior, (cfg.scale_std.powi(2)).ln())? / b)?;
+    let depth = (gauss_kl_sum(&o.mu_d, &o.lv_d, 0.0, 0.0)? / b)?;
+    let obj_on = (beta_kl(&o.a, &o.b, cfg.obj_on_alpha, cfg.obj_on_beta)?.sum_all()? / b)?;
+    let features = (gauss_kl_sum(&o.mu_f, &o.lv_f, 0.0, 0.0)? / b)?;
+    let bg = (gauss_kl_sum(&o.mu_bg, &o.lv_bg, 0.0, 0.0)? / b)?;
+    let kl = (((((&chamfer + &offset)? + &depth)? + &scale)? + &obj_on)?
+        + ((&features + &bg)? * cfg.kl_balance)?)?;
+    let total = ((&rec * cfg.beta_rec)? + (kl * cfg.beta_kl)?)?;
+    Ok(Loss { total, rec, chamfer, offset, scale, depth, obj_on, features, bg })
+}
+
+/// PSNR in dB of a reconstruction against images in [0, 1].
+pub fn psnr(x: &Tensor, rec: &Tensor) -> Result<f64> {
+    let mse = (x - rec.clamp(0.0, 1.0)?)?.sqr()?.mean_all()?.to_scalar::<f32>()?;
+    Ok(-10.0 * f64::from(mse.max(1e-12)).log10())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use candle_core::Device;
+
+    #[test]
+    fn gaussian_kl_is_zero_at_the_prior_and_matches_the_closed_form() -> Result<()> {
+        let dev = Device::Cpu;
+        let mu = Tensor::new(&[0.3f64], &dev)?;
+        let lv = Tensor::new(&[(0.04f64).ln()], &dev)?;
+        assert!(gauss_kl_sum(&mu, &lv, 0.3, 0.04f64.ln())?.to_scalar::<f64>()?.abs() < 1e-12);
+        // KL(N(1, 1) ‖ N(0, 4)) = ln 2 + (1 + 1)/8 − ½.
+        let kl = gauss_kl_sum(
+            &Tensor::new(&[1f64], &dev)?,
+            &Tensor::new(&[0f64], &dev)?,
+            0.0,
+            4f64.ln(),
+        )?;
+        assert!((kl.to_scalar::<f64>()? - (2f64.ln() + 0.25 - 0.5)).abs() < 1e-12);
+        Ok(())
+    }
+
+    #[test]
+    fn chamfer_kl_pairs_each_point_with_its_nearest() -> Result<()> {
+        let dev = Device::Cpu;
+        let mu = Tensor::new(&[[[0f64, 0.0], [1.0, 0.0]]], &dev)?;
+        let kp = Tensor::new(&[[[0f64, 0.0], [1.0, 0.0], [1.0, 2.0]]], &dev)?;
+        // Forward (over kp): 0 + 0 + ½·4; reverse (over mu): 0 + 0.
+        let v = chamfer_kl(&mu, &kp, 1.0)?.to_scalar::<f64>()?;
+        assert!((v - 2.0).abs() < 1e-12, "{v}");
+        Ok(())
+    }
+}
