@@ -1,0 +1,2 @@
+//! placeholder
+pub struct KitchenBatch;
