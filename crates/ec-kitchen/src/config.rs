@@ -32,7 +32,7 @@ impl Default for PhysicsParams {
             steps_per_action: 40,
             solver_iterations: 4,
             gravity: -9.81,
-            contact_frequency: 300.0,
+            contact_frequency: 200.0,
             robot_friction: 1.0,
             kitchen_friction: 0.6,
             kettle_friction: 0.8,
@@ -59,7 +59,7 @@ pub struct ObjectJointParams {
 impl Default for ObjectJointParams {
     fn default() -> Self {
         Self {
-            knob_friction: 0.05,
+            knob_friction: 0.1,
             switch_friction: 0.05,
             slide_friction: 2.0,
             door_friction: 0.4,

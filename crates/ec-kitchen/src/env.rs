@@ -122,10 +122,24 @@ pub struct KitchenEnv {
     goal: Option<Goal>,
 }
 
+/// Collision groups: the fixed kitchen, the articulated objects and the kettle. Fixed boxes and
+/// articulated objects never touch each other (joint limits hold the objects in place; a door
+/// pressed against its carcass by a contact and a joint limit at once is overconstrained and
+/// goes NaN with stiff contacts); everything touches the robot and the kettle.
 const KITCHEN_GROUP: Group = Group::GROUP_2;
+const OBJECT_GROUP: Group = Group::GROUP_3;
+const KETTLE_GROUP: Group = Group::GROUP_4;
 
 fn groups_all() -> InteractionGroups {
-    InteractionGroups::new(KITCHEN_GROUP, Group::ALL, InteractionTestMode::And)
+    InteractionGroups::new(KITCHEN_GROUP, ROBOT_GROUP.union(KETTLE_GROUP), InteractionTestMode::And)
+}
+
+fn object_groups() -> InteractionGroups {
+    InteractionGroups::new(OBJECT_GROUP, ROBOT_GROUP.union(KETTLE_GROUP), InteractionTestMode::And)
+}
+
+fn kettle_groups() -> InteractionGroups {
+    InteractionGroups::new(KETTLE_GROUP, Group::ALL, InteractionTestMode::And)
 }
 
 fn groups_none() -> InteractionGroups {
@@ -375,10 +389,10 @@ impl KitchenEnv {
                 false,
                 [-1.57, 0.0],
                 &boxes,
-                0.05,
+                0.4,
                 f,
                 obj.knob_friction,
-                obj.damping * 0.01,
+                obj.damping * 0.1,
             ));
         }
         // Light switch: lever about +x.
@@ -388,10 +402,10 @@ impl KitchenEnv {
             false,
             [-0.7, 0.0],
             &[(SWITCH_LEVER.0, SWITCH_LEVER.1, tag::SWITCH_LEVER)],
-            0.03,
+            0.2,
             f,
             obj.switch_friction,
-            obj.damping * 0.01,
+            obj.damping * 0.1,
         );
         // Sliding door along +y, with its handle.
         let (sc, sh) = SLIDE_DOOR;
@@ -478,7 +492,9 @@ impl KitchenEnv {
         let vol: f32 = KETTLE_BOXES.iter().map(|(_, h)| 8.0 * h[0] * h[1] * h[2]).sum();
         for (c, h) in KETTLE_BOXES {
             w.insert_collider(
-                cuboid(c, h, p.kettle_friction, tag::KETTLE).density(KETTLE_MASS / vol),
+                cuboid(c, h, p.kettle_friction, tag::KETTLE)
+                    .density(KETTLE_MASS / vol)
+                    .collision_groups(kettle_groups()),
                 Some(kettle),
             );
         }
@@ -705,7 +721,10 @@ fn add_object(
     let body = w.insert_body(RigidBodyBuilder::dynamic().pose(pose).can_sleep(false));
     let vol: f32 = boxes.iter().map(|(_, h, _)| 8.0 * h[0] * h[1] * h[2]).sum();
     for &(c, h, t) in boxes {
-        w.insert_collider(cuboid(c, h, friction, t).density(mass / vol), Some(body));
+        w.insert_collider(
+            cuboid(c, h, friction, t).density(mass / vol).collision_groups(object_groups()),
+            Some(body),
+        );
     }
     let frame = robot::pose(DVec3::ZERO, axis_rot);
     let (mask, axis) = if prismatic {

@@ -9,7 +9,7 @@
 //! |---|---|---|---|---|
 //! | counter | x ∈ [0.30, 1.00], y ∈ [−0.80, 0.90], top at 0.90 | fixed | | |
 //! | 4 burner knobs | (0.35, −0.40 / −0.31 / −0.22 / −0.13), top of the counter | revolute about +z | [−1.57, 0] | `knob_Joint_1..4` |
-//! | light switch | lever on a panel, hinge (0.603, −0.46, 1.03) | revolute about +x | [−0.7, 0] | `lightswitch` |
+//! | light switch | lever on a panel, hinge (0.553, −0.40, 1.03) | revolute about +x | [−0.7, 0] | `lightswitch` |
 //! | slide cabinet | door in front of the upper-right cabinet | prismatic along +y | [0, 0.44] | `slidedoor_joint` |
 //! | hinge cabinet | two doors of the upper-left cabinet, hinges at y = 0.815 / 0.125 | revolute about +z | [−1.57, 0] / [0, 1.57] | `leftdoorhinge` / `rightdoorhinge` |
 //! | microwave | door hinged at its left edge (0.507, 0.82) | revolute about +z | [−2.094, 0] | `micro0joint` |
@@ -58,29 +58,29 @@ pub const KNOB_BAR: (f32, [f32; 3]) = (0.024, [0.024, 0.007, 0.012]);
 pub const KNOB_RING_HALF: [f32; 3] = [0.028, 0.028, 0.0015];
 
 /// Light-switch panel (fixed).
-pub const SWITCH_PANEL: ([f32; 3], [f32; 3]) = ([0.65, -0.46, 1.015], [0.03, 0.06, 0.115]);
+pub const SWITCH_PANEL: ([f32; 3], [f32; 3]) = ([0.60, -0.40, 1.015], [0.03, 0.06, 0.115]);
 /// Light-switch hinge (axis +x through this point).
-pub const SWITCH_HINGE: Vec3 = Vec3::new(0.603, -0.46, 1.03);
+pub const SWITCH_HINGE: Vec3 = Vec3::new(0.553, -0.40, 1.03);
 /// The lever in the hinge frame: centre and half extents (it points up at angle 0).
 pub const SWITCH_LEVER: ([f32; 3], [f32; 3]) = ([0.0, 0.0, 0.045], [0.015, 0.007, 0.045]);
 /// The lamp on the wall above the switch (visual only): lit when the switch is on.
-pub const LAMP: ([f32; 3], [f32; 3]) = ([0.985, -0.46, 1.22], [0.012, 0.10, 0.03]);
+pub const LAMP: ([f32; 3], [f32; 3]) = ([0.985, -0.40, 1.18], [0.012, 0.10, 0.03]);
 
 /// Upper-right cabinet carcass (behind the sliding door).
-pub const SLIDE_CABINET: ([f32; 3], [f32; 3]) = ([0.85, -0.44, 1.50], [0.15, 0.36, 0.20]);
+pub const SLIDE_CABINET: ([f32; 3], [f32; 3]) = ([0.85, -0.40, 1.45], [0.15, 0.33, 0.20]);
 /// Sliding door centre at joint position 0 and half extents; it slides along +y.
-pub const SLIDE_DOOR: ([f32; 3], [f32; 3]) = ([0.682, -0.60, 1.50], [0.01, 0.15, 0.19]);
+pub const SLIDE_DOOR: ([f32; 3], [f32; 3]) = ([0.682, -0.56, 1.45], [0.01, 0.15, 0.19]);
 /// The sliding door's handle in the door frame (a vertical bar standing off the door).
 pub const SLIDE_HANDLE: ([f32; 3], [f32; 3]) = ([-0.042, 0.12, -0.08], [0.008, 0.008, 0.07]);
 
 /// Upper-left cabinet carcass (behind the two hinged doors).
-pub const HINGE_CABINET: ([f32; 3], [f32; 3]) = ([0.85, 0.47, 1.50], [0.15, 0.35, 0.20]);
+pub const HINGE_CABINET: ([f32; 3], [f32; 3]) = ([0.85, 0.47, 1.45], [0.15, 0.35, 0.20]);
 /// Hinge positions (x, y) of the left door (outer edge, y = 0.815) and the right door
 /// (y = 0.125); axes +z.
 pub const HINGE_LEFT: [f32; 2] = [0.687, 0.815];
 pub const HINGE_RIGHT: [f32; 2] = [0.687, 0.125];
 /// Door width (hinge to free edge), half thickness, half height, centre height.
-pub const HINGE_DOOR: (f32, f32, f32, f32) = (0.34, 0.01, 0.19, 1.50);
+pub const HINGE_DOOR: (f32, f32, f32, f32) = (0.34, 0.01, 0.19, 1.45);
 /// Handle of a hinged door, in the door frame: distance from the hinge along the door,
 /// standoff in front of the door (−x at angle 0), centre height offset, half extents.
 pub const HINGE_HANDLE: (f32, f32, f32, [f32; 3]) = (0.30, 0.042, -0.08, [0.008, 0.008, 0.07]);
