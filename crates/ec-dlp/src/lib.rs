@@ -9,14 +9,18 @@
 //! - [`nn`]: ConvBlock, KeyPointCNN, MLPs with the original initialisation.
 //! - [`model`]: prior, encoders, decoders, compositing; deterministic encoding.
 //! - [`loss`]: the ELBO with its warm-up and noisy phases.
+//! - [`data`]: images from episode datasets, split by episode.
+//! - [`train`]: Adam, StepLR, exact-resume checkpoints, model files.
 
 pub mod config;
+pub mod data;
 pub mod loss;
 pub mod model;
 pub mod nn;
 pub mod sampler;
 pub mod seeded;
 pub mod special;
+pub mod train;
 
 pub use config::Config;
 pub use model::{Dlp, Output, Phase};
