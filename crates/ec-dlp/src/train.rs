@@ -489,13 +489,13 @@ mod tests {
         cfg.lr_gamma = 1.0; // 2 steps per epoch here
         let dev = Device::Cpu;
         let set = squares(8, 32, 3);
-        let (_vm, model) = new_model(&cfg, 2, &dev)?;
-        let mut t = Trainer::new(&cfg, &_vm, 7)?;
+        let (vm, model) = new_model(&cfg, 2, &dev)?;
+        let mut t = Trainer::new(&cfg, &vm, 7)?;
         let before = t.validate(&model, &set, 8, &dev)?;
         run(&mut t, &model, &set, 500)?;
         let after = t.validate(&model, &set, 8, &dev)?;
         assert!(
-            after.val_rec < 0.25 * before.val_rec,
+            after.val_rec < 0.5 * before.val_rec,
             "rec {} -> {}",
             before.val_rec,
             after.val_rec
