@@ -17,6 +17,8 @@ pub enum BenchWhat {
     /// sampling at batch 1 and 96, at the paper and CPU configurations (2 views × 24 particles
     /// × 10 features, horizon 5), as `shared/bench/torch_ecdiffuser_ref.py` measures PyTorch.
     Denoiser,
+    /// Kitchen environment steps per second (random actions), without and with rendering.
+    Kitchen,
 }
 
 #[derive(Args, Debug)]
@@ -42,6 +44,7 @@ pub fn bench(a: BenchArgs) -> Result<()> {
         BenchWhat::Env => bench_env(&a),
         BenchWhat::Render => bench_render(&a),
         BenchWhat::Denoiser => bench_denoiser(&a),
+        BenchWhat::Kitchen => crate::kitchen::bench(&a),
     }
 }
 

@@ -14,13 +14,18 @@ use std::time::Instant;
 pub enum EnvName {
     PushCube,
     PushT,
+    /// The FrankaKitchen-style environment (ec-kitchen): verbs collect, expert-eval, bench kitchen.
+    Kitchen,
 }
 
 impl EnvName {
-    fn task(self) -> Task {
+    fn task(self) -> Result<Task> {
         match self {
-            EnvName::PushCube => Task::PushCube,
-            EnvName::PushT => Task::PushT,
+            EnvName::PushCube => Ok(Task::PushCube),
+            EnvName::PushT => Ok(Task::PushT),
+            EnvName::Kitchen => {
+                bail!("--env kitchen is not a push environment: use collect, expert-eval or bench kitchen")
+            }
         }
     }
 }
@@ -47,7 +52,7 @@ pub struct EnvArgs {
 
 impl EnvArgs {
     pub fn config(&self) -> Result<PushEnvConfig> {
-        let mut cfg = PushEnvConfig::new(self.env.task(), self.objects);
+        let mut cfg = PushEnvConfig::new(self.env.task()?, self.objects);
         if let Some(c) = self.num_colors {
             cfg.num_colors = c;
         }
@@ -108,6 +113,9 @@ fn bar(len: usize, what: &str) -> ProgressBar {
 }
 
 pub fn collect(a: CollectArgs) -> Result<()> {
+    if let EnvName::Kitchen = a.env.env {
+        return crate::kitchen::collect(a);
+    }
     let cfg = a.env.config()?;
     if a.episodes == 0 {
         bail!("--episodes must be ≥ 1");
@@ -174,6 +182,9 @@ pub struct ExpertEvalArgs {
 }
 
 pub fn expert_eval(a: ExpertEvalArgs) -> Result<()> {
+    if let EnvName::Kitchen = a.env.env {
+        return crate::kitchen::expert_eval(a);
+    }
     let cfg = a.env.config()?;
     if a.episodes == 0 {
         bail!("--episodes must be ≥ 1");

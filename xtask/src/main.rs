@@ -6,6 +6,7 @@
 
 mod bench;
 mod collect;
+mod kitchen;
 mod policy;
 mod reproduce;
 mod viz;

@@ -744,3 +744,177 @@ fn add_object(
     mb.damping_mut().fill(damping);
     ObjJoint { joint: handle, prismatic }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::rollout::RandomPolicy;
+
+    fn env(seed: u64) -> KitchenEnv {
+        let mut e = KitchenEnv::new(KitchenConfig::default()).expect("env");
+        e.reset_episode(seed).expect("reset");
+        e
+    }
+
+    #[test]
+    fn multibody_links_match_the_panda_kinematics() {
+        let e = env(3);
+        let fk = e.kinematics().forward(&e.arm_q());
+        let phys = e.robot().link_poses(e.world());
+        for i in 0..7 {
+            let d = (fk.links[i + 1].translation - phys[i].translation).length();
+            let r = DQuat::from_mat3(&fk.links[i + 1].matrix3)
+                .angle_between(DQuat::from_mat3(&phys[i].matrix3));
+            assert!(d < 1e-5 && r < 1e-4, "link {}: {d} m, {r} rad", i + 1);
+        }
+        // The reset pose is the home pose plus at most the configured noise.
+        let home = home_q();
+        for (q, h) in e.arm_q().iter().zip(home) {
+            assert!((q - h).abs() <= e.config().init.arm_q + 1e-6);
+        }
+    }
+
+    #[test]
+    fn action_one_commands_two_rad_per_second() {
+        let mut e = env(4);
+        let q0 = e.robot_q();
+        for _ in 0..5 {
+            e.step(&[0.5, 0.0, 0.0, 0.0, 0.0, 0.0, -0.5, -1.0, -1.0]).expect("step");
+        }
+        let q1 = e.robot_q();
+        // 0.5 · 2 rad/s · 5 · 0.08 s = 0.4 rad; the servo lags by a few mrad.
+        assert!((q1[0] - q0[0] - 0.4).abs() < 0.02, "{}", q1[0] - q0[0]);
+        assert!((q1[6] - q0[6] + 0.4).abs() < 0.02, "{}", q1[6] - q0[6]);
+        for i in 1..6 {
+            assert!((q1[i] - q0[i]).abs() < 0.02, "joint {i} moved {}", q1[i] - q0[i]);
+        }
+        // The fingers close (0.2 m/s for 0.4 s would be 8 cm: they stop at 0).
+        assert!(q1[7] < 1e-3 && q1[8] < 1e-3, "{q1:?}");
+    }
+
+    #[test]
+    fn joint_limits_hold_under_saturated_actions() {
+        let mut e = env(5);
+        let tol = [0.02; NUM_DOFS];
+        for sign in [1.0f32, -1.0] {
+            for _ in 0..40 {
+                e.step(&[sign; ACTION_DIM]).expect("step");
+                let q = e.robot_q();
+                for i in 0..NUM_DOFS {
+                    assert!(
+                        q[i] >= Q_LOWER[i] - tol[i] && q[i] <= Q_UPPER[i] + tol[i],
+                        "joint {i} at {} outside [{}, {}]",
+                        q[i],
+                        Q_LOWER[i],
+                        Q_UPPER[i]
+                    );
+                }
+            }
+        }
+        let s = e.object_state();
+        assert!(s.iter().all(|v| v.is_finite()));
+        for (v, (lo, hi)) in s[..9].iter().zip([
+            (-1.57, 0.0),
+            (-1.57, 0.0),
+            (-1.57, 0.0),
+            (-1.57, 0.0),
+            (-0.7, 0.0),
+            (0.0, 0.44),
+            (-1.57, 0.0),
+            (0.0, 1.57),
+            (-2.094, 0.0),
+        ]) {
+            assert!(*v >= lo - 0.02 && *v <= hi + 0.02, "object joint {v} outside [{lo}, {hi}]");
+        }
+    }
+
+    #[test]
+    fn bad_actions_are_errors() {
+        let mut e = env(6);
+        assert!(matches!(e.step(&[0.0; 8]), Err(EnvError::Action(_))));
+        let mut a = [0.0f32; ACTION_DIM];
+        a[3] = f32::NAN;
+        let err = e.step(&a).expect_err("NaN action");
+        assert!(err.to_string().contains("component 3"), "{err}");
+        a[3] = f32::INFINITY;
+        assert!(e.step(&a).is_err());
+        assert_eq!(e.steps(), 0, "a rejected action must not step");
+        // Values outside [−1, 1] are clipped, not rejected.
+        e.step(&[5.0; ACTION_DIM]).expect("clipped");
+        // A finished episode refuses further steps.
+        let mut cfg = KitchenConfig::default();
+        cfg.episode_len = 2;
+        let mut e = KitchenEnv::new(cfg).expect("env");
+        e.step(&[0.0; ACTION_DIM]).expect("1");
+        e.step(&[0.0; ACTION_DIM]).expect("2");
+        assert!(e.is_done());
+        assert!(matches!(e.step(&[0.0; ACTION_DIM]), Err(EnvError::Other(_))));
+    }
+
+    #[test]
+    fn same_seed_same_trajectory_bitwise() {
+        let run = |seed: u64| {
+            let mut e = env(seed);
+            let mut p = RandomPolicy::new(seed);
+            let mut out = Vec::new();
+            for _ in 0..25 {
+                e.step(&p.act()).expect("step");
+                out.extend(e.obs().iter().map(|v| v.to_bits()));
+            }
+            out
+        };
+        let a = run(11);
+        assert_eq!(a, run(11));
+        assert_ne!(a, run(12));
+        // Independent of what the environment ran before (the world is rebuilt per reset).
+        let mut e = env(99);
+        for _ in 0..5 {
+            e.step(&[0.3; ACTION_DIM]).expect("step");
+        }
+        e.reset_episode(11).expect("reset");
+        let mut p = RandomPolicy::new(11);
+        let mut b = Vec::new();
+        for _ in 0..25 {
+            e.step(&p.act()).expect("step");
+            b.extend(e.obs().iter().map(|v| v.to_bits()));
+        }
+        assert_eq!(a, b);
+    }
+
+    #[test]
+    fn no_nan_after_10000_random_steps() {
+        let mut e = env(21);
+        let mut p = RandomPolicy::new(21);
+        let mut episode = 0u64;
+        for step in 0..10_000 {
+            if e.is_done() {
+                episode += 1;
+                e.reset_episode(21 + episode).expect("reset");
+            }
+            e.step(&p.act()).expect("step");
+            let obs = e.obs();
+            assert!(obs.iter().all(|v| v.is_finite()), "step {step}: {obs:?}");
+        }
+        assert!(episode >= 30, "{episode} episodes");
+    }
+
+    #[test]
+    fn tasks_are_sampled_four_of_seven_and_reported() {
+        let mut seen = std::collections::HashSet::new();
+        for seed in 0..40 {
+            let e = env(seed);
+            assert_eq!(e.tasks().len(), 4);
+            assert!(e.tasks().windows(2).all(|w| w[0] < w[1]), "sorted, distinct");
+            assert_eq!(e.remaining(), e.tasks());
+            seen.insert(e.tasks().to_vec());
+            let m = e.metrics();
+            assert_eq!(m.tasks_completed, Some(0.0));
+            assert!(!m.success);
+        }
+        assert!(seen.len() > 15, "only {} task sets in 40 seeds", seen.len());
+        assert_eq!(
+            KitchenEnv::entity_state_of(&env(0).obs()).len(),
+            NUM_ENTITIES * ENTITY_FEATURES
+        );
+    }
+}

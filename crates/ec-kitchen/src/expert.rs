@@ -560,3 +560,33 @@ pub fn goal_demo(cfg: &KitchenConfig, seed: u64, tasks: &[Task]) -> Result<Goal,
     }
     Ok(last.expect("at least one attempt ran"))
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use ec_data::seeds::{SeedDomain, episode_seed};
+
+    #[test]
+    fn expert_completes_most_tasks_and_is_deterministic() {
+        let cfg = KitchenConfig::default();
+        let mut total = 0.0;
+        let mut orders = std::collections::HashSet::new();
+        for i in 0..4 {
+            let seed = episode_seed(SeedDomain::Eval, 7, i);
+            let mut e = KitchenEnv::new(cfg.clone()).expect("env");
+            e.reset_episode(seed).expect("reset");
+            orders.insert(Expert::new(&e, seed, ExpertParams::default()).order().to_vec());
+            run_expert(&mut e, seed).expect("expert");
+            total += e.metrics().tasks_completed.expect("kitchen metric");
+            if i == 0 {
+                let first = e.obs();
+                let mut again = KitchenEnv::new(cfg.clone()).expect("env");
+                again.reset_episode(seed).expect("reset");
+                run_expert(&mut again, seed).expect("expert");
+                assert_eq!(first, again.obs(), "same seed, same final observation");
+            }
+        }
+        assert!(total >= 12.0, "expert completed {total} of 16 tasks in 4 episodes");
+        assert_eq!(orders.len(), 4, "task orders vary");
+    }
+}
