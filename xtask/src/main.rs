@@ -13,6 +13,24 @@ mod viz;
 
 use clap::{Parser, Subcommand};
 
+/// glibc malloc unmaps freed tensors and the kernel zeroes fresh pages on the next step (a third
+/// of a denoiser training step was page clearing). mimalloc, told never to purge freed memory,
+/// reuses it instead.
+#[global_allocator]
+static ALLOCATOR: mimalloc::MiMalloc = mimalloc::MiMalloc;
+
+/// `mi_option_purge_delay` in mimalloc v2's `mi_option_e` (libmimalloc-sys 0.1.49, pinned).
+const MI_OPTION_PURGE_DELAY: libmimalloc_sys::mi_option_t = 15;
+
+/// Keeps freed memory mapped: the next training step's tensors reuse it without page faults.
+fn keep_freed_memory() {
+    // SAFETY: called first thing in `main`, before any other thread exists (the setter is not
+    // thread-safe); the option index is that of the pinned mimalloc version.
+    unsafe { libmimalloc_sys::mi_option_set(MI_OPTION_PURGE_DELAY, -1) };
+    // SAFETY: as above.
+    debug_assert_eq!(unsafe { libmimalloc_sys::mi_option_get(MI_OPTION_PURGE_DELAY) }, -1);
+}
+
 #[derive(Parser)]
 #[command(name = "cargo xtask", about = "EC-Diffuser in Rust: the pipeline verbs", version)]
 struct Cli {
@@ -38,7 +56,20 @@ enum Cmd {
     Eval(policy::EvalArgs),
 }
 
+/// candle runs its element-wise ops on a pool of spinning threads of its own, beside rayon's
+/// pool that our kernels and candle's matmuls use: on two cores the spinners steal the cores the
+/// matmuls need (a GT training step went from 0.78 s to 0.45 s without them). The hot ops are our
+/// fused kernels anyway, so candle's own pool is reduced to the calling thread.
+fn single_candle_pool() {
+    if std::env::var_os("CANDLE_NUM_THREADS").is_none() {
+        // SAFETY: called first thing in `main`, before any other thread exists.
+        unsafe { std::env::set_var("CANDLE_NUM_THREADS", "1") };
+    }
+}
+
 fn main() -> anyhow::Result<()> {
+    keep_freed_memory();
+    single_candle_pool();
     // Before any thread starts: the renderer's Vulkan driver wants a runtime directory.
     ec_render::private_runtime_dir();
     let cli = Cli::parse();

@@ -11,7 +11,7 @@ use candle_core::{DType, Result, Tensor, bail};
 use candle_nn::{Init, Linear, Module, VarBuilder};
 
 use crate::config::Config;
-use crate::layers::{Mlp, linear_torch_default};
+use crate::layers::{Kernels, Mlp, linear_gelu, linear_torch_default};
 use crate::transformer::ParticleTransformer;
 
 /// Scale of the learned action / view encodings, `0.02 · randn` in the original.
@@ -46,21 +46,23 @@ struct TimeMlp {
     fc1: Linear,
     fc2: Linear,
     width: usize,
+    kernels: Kernels,
 }
 
 impl TimeMlp {
-    fn new(width: usize, vb: VarBuilder) -> Result<Self> {
+    fn new(width: usize, kernels: Kernels, vb: VarBuilder) -> Result<Self> {
         Ok(Self {
             fc1: linear_torch_default(width, 4 * width, true, vb.pp("1"))?,
             fc2: linear_torch_default(4 * width, width, true, vb.pp("3"))?,
             width,
+            kernels,
         })
     }
 
     /// `t: [B]` → `[B, D]` in `dtype`.
     fn forward(&self, t: &Tensor, dtype: DType) -> Result<Tensor> {
         let emb = sinusoidal_embedding(t, self.width)?.to_dtype(dtype)?; // [B, D]
-        self.fc2.forward(&self.fc1.forward(&emb)?.gelu_erf()?) // [B, D]
+        self.fc2.forward(&linear_gelu(&self.fc1, &emb, self.kernels)?) // [B, D]
     }
 }
 
@@ -105,6 +107,12 @@ impl Denoiser {
     ///
     /// Fails if `cfg` does not validate (the message names the field).
     pub fn new(cfg: &Config, vb: VarBuilder) -> Result<Self> {
+        Self::with_kernels(cfg, Kernels::default(), vb)
+    }
+
+    /// [`Denoiser::new`] with a choice of kernels: the fused CPU kernels (the default) or the
+    /// composed reference ops. Both compute the same function from the same parameters.
+    pub fn with_kernels(cfg: &Config, kernels: Kernels, vb: VarBuilder) -> Result<Self> {
         cfg.validate().map_err(candle_core::Error::wrap)?;
         let (d, hidden) = (cfg.width, cfg.hidden);
         let encoding = Init::Randn { mean: 0.0, stdev: ENCODING_STD };
@@ -114,14 +122,36 @@ impl Denoiser {
             .collect::<Result<Vec<_>>>()?;
         Ok(Self {
             cfg: cfg.clone(),
-            action_projection: Mlp::new(cfg.action_dim, hidden, d, vb.pp("action_projection"))?,
-            particle_projection: Mlp::new(cfg.features, hidden, d, vb.pp("particle_projection"))?,
+            action_projection: Mlp::new(
+                cfg.action_dim,
+                hidden,
+                d,
+                kernels,
+                vb.pp("action_projection"),
+            )?,
+            particle_projection: Mlp::new(
+                cfg.features,
+                hidden,
+                d,
+                kernels,
+                vb.pp("particle_projection"),
+            )?,
             action_encoding: vb.get_with_hints((1, 1, d), "action_encoding", encoding)?,
             view_encodings,
-            time_mlp: TimeMlp::new(d, vb.pp("time_mlp"))?,
-            particle_transformer: ParticleTransformer::new(cfg, vb.pp("particle_transformer"))?,
-            action_decoder: Mlp::new(d, hidden, cfg.action_dim, vb.pp("action_decoder"))?,
-            particle_decoder: Mlp::new(d, hidden, cfg.features, vb.pp("particle_decoder"))?,
+            time_mlp: TimeMlp::new(d, kernels, vb.pp("time_mlp"))?,
+            particle_transformer: ParticleTransformer::new(
+                cfg,
+                kernels,
+                vb.pp("particle_transformer"),
+            )?,
+            action_decoder: Mlp::new(d, hidden, cfg.action_dim, kernels, vb.pp("action_decoder"))?,
+            particle_decoder: Mlp::new(
+                d,
+                hidden,
+                cfg.features,
+                kernels,
+                vb.pp("particle_decoder"),
+            )?,
         })
     }
 
@@ -519,7 +549,20 @@ mod tests {
     #[test]
     fn every_parameter_receives_a_gradient() -> Result<()> {
         let cfg = small(2);
-        let (varmap, net) = seeded(&cfg, 7)?;
+        let (varmap, fused) = seeded(&cfg, 7)?;
+        let vb = candle_nn::VarBuilder::from_varmap(&varmap, DType::F32, &Device::Cpu);
+        let reference = Denoiser::with_kernels(&cfg, Kernels::Reference, vb)?;
+        for net in [fused, reference] {
+            every_parameter_receives_a_gradient_through(&cfg, &varmap, &net)?;
+        }
+        Ok(())
+    }
+
+    fn every_parameter_receives_a_gradient_through(
+        cfg: &Config,
+        varmap: &VarMap,
+        net: &Denoiser,
+    ) -> Result<()> {
         let x = uniform(&[2, 3, cfg.transition_dim()], 8)?;
         let t = Tensor::new(&[1u32, 3], &Device::Cpu)?;
         let loss = net.forward(&x, &t)?.sqr()?.sum_all()?;
@@ -543,6 +586,38 @@ mod tests {
             }
         }
         assert!(missing.is_empty(), "no gradient reaches: {missing:?}");
+        Ok(())
+    }
+
+    #[test]
+    fn fused_kernels_match_the_reference_ops_in_outputs_and_gradients() -> Result<()> {
+        // Two horizons: the full one and a shorter one (pos_emb[:, :H]).
+        for (cfg, h) in [(small(2), 3), (small(1), 2)] {
+            let (varmap, fused) = seeded(&cfg, 21)?;
+            let vb = candle_nn::VarBuilder::from_varmap(&varmap, DType::F32, &Device::Cpu);
+            let reference = Denoiser::with_kernels(&cfg, Kernels::Reference, vb)?;
+            let x = uniform(&[3, h, cfg.transition_dim()], 22)?;
+            let t = Tensor::new(&[0u32, 2, 4], &Device::Cpu)?;
+            let w = uniform(&[3, h, cfg.transition_dim()], 23)?;
+            let run = |net: &Denoiser| -> Result<(Tensor, candle_core::backprop::GradStore)> {
+                let y = net.forward(&x, &t)?;
+                let grads = (&y * &w)?.sum_all()?.backward()?;
+                Ok((y, grads))
+            };
+            let (y_f, g_f) = run(&fused)?;
+            let (y_r, g_r) = run(&reference)?;
+            let scale = y_r.abs()?.flatten_all()?.max(0)?.to_scalar::<f32>()?;
+            assert!(max_abs_diff(&y_f, &y_r)? <= 1e-5 * (1.0 + scale), "outputs differ");
+            for (name, var) in varmap.data().lock().expect("varmap").iter() {
+                let (a, b) = (
+                    g_f.get(var.as_tensor()).expect("fused gradient"),
+                    g_r.get(var.as_tensor()).expect("reference gradient"),
+                );
+                let scale = b.abs()?.flatten_all()?.max(0)?.to_scalar::<f32>()?;
+                let diff = max_abs_diff(a, b)?;
+                assert!(diff <= 1e-4 * (1.0 + scale), "{name}: gradients differ by {diff}");
+            }
+        }
         Ok(())
     }
 

@@ -47,28 +47,81 @@ pub(crate) fn linear_transformer(
     Ok(Linear::new(weight, bias))
 }
 
+/// Which implementation of the hot ops a network uses.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum Kernels {
+    /// The fused CPU kernels of `ec-kernels` where they apply (f32 on the CPU), the composed
+    /// ops elsewhere.
+    #[default]
+    Fused,
+    /// Only ops composed from candle primitives: the reference the fused kernels are checked
+    /// against, and what runs on other devices and dtypes.
+    Reference,
+}
+
+impl Kernels {
+    /// Whether the fused kernels run on `x`.
+    pub(crate) fn fused_for(self, x: &Tensor) -> bool {
+        self == Kernels::Fused && ec_kernels::supported(x)
+    }
+}
+
+/// `x·Wᵀ + b` over the last axis as one 2-D matmul whatever the rank of `x` (candle's `Linear`
+/// broadcasts the weight over the leading axes and runs a slow batched matmul instead); the
+/// fused linear kernel where it applies.
+pub(crate) fn linear_nd(lin: &Linear, x: &Tensor, kernels: Kernels) -> Result<Tensor> {
+    if kernels.fused_for(x) {
+        return ec_kernels::linear(x, lin.weight(), lin.bias());
+    }
+    let (last, lead) = x.dims().split_last().ok_or_else(|| {
+        candle_core::Error::Msg("linear: input must have at least one axis".into())
+    })?;
+    let rows = lead.iter().product::<usize>();
+    let y = lin.forward(&x.reshape((rows, *last))?)?;
+    let mut dims = lead.to_vec();
+    dims.push(y.dim(1)?);
+    y.reshape(dims)
+}
+
+/// `gelu_erf(lin(x))` over the last axis, fused where the kernels apply.
+pub(crate) fn linear_gelu(lin: &Linear, x: &Tensor, kernels: Kernels) -> Result<Tensor> {
+    match lin.bias() {
+        Some(bias) if kernels.fused_for(x) => {
+            ec_kernels::bias_gelu(&ec_kernels::linear(x, lin.weight(), None)?, bias)
+        }
+        _ => linear_nd(lin, x, kernels)?.gelu_erf(),
+    }
+}
+
 /// `nn.Sequential(Linear(i→h), GELU(), Linear(h→o))` with PyTorch default init; the two
 /// Linears sit at indices 0 and 2 of the Sequential, hence the paths `{vb}.0` and `{vb}.2`.
 #[derive(Debug, Clone)]
 pub(crate) struct Mlp {
     fc1: Linear,
     fc2: Linear,
+    kernels: Kernels,
 }
 
 impl Mlp {
-    pub(crate) fn new(input: usize, hidden: usize, output: usize, vb: VarBuilder) -> Result<Self> {
+    pub(crate) fn new(
+        input: usize,
+        hidden: usize,
+        output: usize,
+        kernels: Kernels,
+        vb: VarBuilder,
+    ) -> Result<Self> {
         Ok(Self {
             fc1: linear_torch_default(input, hidden, true, vb.pp("0"))?,
             fc2: linear_torch_default(hidden, output, true, vb.pp("2"))?,
+            kernels,
         })
     }
 }
 
 impl Module for Mlp {
-    /// `[.., i] → [.., o]`. The input should be contiguous: candle's Linear falls back to a
-    /// slow broadcast matmul otherwise.
+    /// `[.., i] → [.., o]`.
     fn forward(&self, x: &Tensor) -> Result<Tensor> {
-        self.fc2.forward(&self.fc1.forward(x)?.gelu_erf()?)
+        linear_nd(&self.fc2, &linear_gelu(&self.fc1, x, self.kernels)?, self.kernels)
     }
 }
 

@@ -18,7 +18,10 @@
 //! Ground-truth entities use the same network with `views = 1` (see [`config`]).
 //!
 //! Every op here is differentiable: LayerNorm and softmax are written from primitives because
-//! candle's fused `layer_norm` / `softmax_last_dim` drop gradients (rust-stack-notes).
+//! candle's fused `layer_norm` / `softmax_last_dim` drop gradients (rust-stack-notes). On the
+//! CPU in f32 the hot ops (LayerNorm + modulation, attention, bias + GELU, gated residuals) run
+//! as the fused kernels of `ec-kernels` ([`Kernels::Fused`], the default); [`Kernels::Reference`]
+//! keeps the composed ops, and the tests hold the two together.
 
 pub mod config;
 mod denoiser;
@@ -28,4 +31,5 @@ mod transformer;
 
 pub use config::{Config, ConfigError};
 pub use denoiser::{Denoiser, num_parameters, sinusoidal_embedding, view_encoding_names};
+pub use layers::Kernels;
 pub use seeded::seeded_var_builder;

@@ -13,7 +13,9 @@ use candle_core::{D, Result, Tensor};
 use candle_nn::{Init, Linear, Module, VarBuilder};
 
 use crate::config::Config;
-use crate::layers::{INIT_STD, layer_norm, linear_transformer, modulate};
+use crate::layers::{
+    INIT_STD, Kernels, LN_EPS, layer_norm, linear_gelu, linear_nd, linear_transformer, modulate,
+};
 
 /// Full multi-head self-attention over all N·H tokens: no mask, no relative bias, q/k/v/proj
 /// without bias.
@@ -43,7 +45,10 @@ impl SelfAttention {
     /// # Shapes
     /// - `x`: `[B, N, H, D]`, contiguous
     /// - returns `[B, N, H, D]`
-    fn forward(&self, x: &Tensor) -> Result<Tensor> {
+    fn forward(&self, x: &Tensor, kernels: Kernels) -> Result<Tensor> {
+        if kernels.fused_for(x) {
+            return self.forward_fused(x);
+        }
         let (b, n, h, d) = x.dims4()?;
         let tokens = n * h;
         let x = x.reshape((b, tokens, d))?; // [B, N·H, D], particle-major as the original
@@ -62,6 +67,15 @@ impl SelfAttention {
         let y = attn.matmul(&v)?; // [B, nh, N·H, hd]
         let y = y.transpose(1, 2)?.reshape((b, tokens, d))?; // [B, N·H, D]
         self.proj.forward(&y)?.reshape((b, n, h, d)) // [B, N, H, D]
+    }
+
+    /// The same with one packed q/k/v matmul and the fused attention kernel.
+    fn forward_fused(&self, x: &Tensor) -> Result<Tensor> {
+        let (b, n, h, d) = x.dims4()?;
+        let w_qkv = Tensor::cat(&[self.query.weight(), self.key.weight(), self.value.weight()], 0)?; // [3D, D]
+        let qkv = ec_kernels::linear(x, &w_qkv, None)?.reshape((b, n * h, 3 * d))?; // [B, N·H, 3D]
+        let y = ec_kernels::attention(&qkv, self.heads)?; // [B, N·H, D]
+        ec_kernels::linear(&y, self.proj.weight(), None)?.reshape((b, n, h, d)) // [B, N, H, D]
     }
 }
 
@@ -82,8 +96,8 @@ impl FeedForward {
     }
 
     /// `[B, N, H, D] → [B, N, H, D]`.
-    fn forward(&self, x: &Tensor) -> Result<Tensor> {
-        self.proj.forward(&self.fc_1.forward(x)?.gelu_erf()?)
+    fn forward(&self, x: &Tensor, kernels: Kernels) -> Result<Tensor> {
+        linear_nd(&self.proj, &linear_gelu(&self.fc_1, x, kernels)?, kernels)
     }
 }
 
@@ -105,10 +119,11 @@ struct AdaLnBlock {
     scale_1: Linear,
     /// gate_mlp
     scale_2: Linear,
+    kernels: Kernels,
 }
 
 impl AdaLnBlock {
-    fn new(cfg: &Config, vb: VarBuilder) -> Result<Self> {
+    fn new(cfg: &Config, kernels: Kernels, vb: VarBuilder) -> Result<Self> {
         let d = cfg.width;
         let modulation = |name: &str| linear_transformer(d, d, true, vb.pp(name));
         Ok(Self {
@@ -120,6 +135,7 @@ impl AdaLnBlock {
             beta_2: modulation("beta_2")?,
             scale_1: modulation("scale_1")?,
             scale_2: modulation("scale_2")?,
+            kernels,
         })
     }
 
@@ -130,6 +146,9 @@ impl AdaLnBlock {
     /// - `c`: `[B, H, D]`, one conditioning vector per horizon step, shared by its N tokens
     /// - returns `[B, N, H, D]`
     fn forward(&self, x: &Tensor, c: &Tensor) -> Result<Tensor> {
+        if self.kernels.fused_for(x) {
+            return self.forward_fused(x, c);
+        }
         let scale_msa = self.gamma_1.forward(c)?; // [B, H, D]
         let shift_msa = self.beta_1.forward(c)?; // [B, H, D]
         let scale_mlp = self.gamma_2.forward(c)?; // [B, H, D]
@@ -138,9 +157,40 @@ impl AdaLnBlock {
         let gate_mlp = self.scale_2.forward(c)?.unsqueeze(1)?; // [B, 1, H, D]
 
         let h = modulate(&layer_norm(x)?, &shift_msa, &scale_msa)?; // [B, N, H, D]
-        let x = (self.attn.forward(&h)?.broadcast_mul(&gate_msa)? + x)?; // [B, N, H, D]
+        let x = (self.attn.forward(&h, Kernels::Reference)?.broadcast_mul(&gate_msa)? + x)?; // [B, N, H, D]
         let h = modulate(&layer_norm(&x)?, &shift_mlp, &scale_mlp)?; // [B, N, H, D]
-        self.mlp.forward(&h)?.broadcast_mul(&gate_mlp)? + x // [B, N, H, D]
+        self.mlp.forward(&h, Kernels::Reference)?.broadcast_mul(&gate_mlp)? + x // [B, N, H, D]
+    }
+
+    /// The same with the six modulations as one matmul and the fused kernels.
+    fn forward_fused(&self, x: &Tensor, c: &Tensor) -> Result<Tensor> {
+        let d = x.dim(3)?;
+        let mods = [
+            &self.gamma_1,
+            &self.beta_1,
+            &self.gamma_2,
+            &self.beta_2,
+            &self.scale_1,
+            &self.scale_2,
+        ];
+        let weights = mods.iter().map(|l| l.weight().clone()).collect::<Vec<_>>();
+        let biases = mods
+            .iter()
+            .map(|l| l.bias().cloned().ok_or_else(|| candle_core::Error::Msg("bias".into())))
+            .collect::<Result<Vec<_>>>()?;
+        let m = ec_kernels::linear(c, &Tensor::cat(&weights, 0)?, Some(&Tensor::cat(&biases, 0)?))?; // [B, H, 6D]
+        let part = |k: usize| m.narrow(2, k * d, d)?.contiguous(); // [B, H, D]
+        let [scale_msa, shift_msa, scale_mlp, shift_mlp, gate_msa, gate_mlp] =
+            [part(0)?, part(1)?, part(2)?, part(3)?, part(4)?, part(5)?];
+        let eps = LN_EPS as f32;
+        let y = self
+            .attn
+            .forward(&ec_kernels::ln_modulate(x, &scale_msa, &shift_msa, eps)?, self.kernels)?;
+        let x = ec_kernels::gated_residual(x, &y, &gate_msa)?; // [B, N, H, D]
+        let y = self
+            .mlp
+            .forward(&ec_kernels::ln_modulate(&x, &scale_mlp, &shift_mlp, eps)?, self.kernels)?;
+        ec_kernels::gated_residual(&x, &y, &gate_mlp) // [B, N, H, D]
     }
 }
 
@@ -149,21 +199,26 @@ impl AdaLnBlock {
 struct FinalLayer {
     gamma: Linear,
     beta: Linear,
+    kernels: Kernels,
 }
 
 impl FinalLayer {
-    fn new(cfg: &Config, vb: VarBuilder) -> Result<Self> {
+    fn new(cfg: &Config, kernels: Kernels, vb: VarBuilder) -> Result<Self> {
         let d = cfg.width;
         Ok(Self {
             gamma: linear_transformer(d, d, true, vb.pp("gamma"))?,
             beta: linear_transformer(d, d, true, vb.pp("beta"))?,
+            kernels,
         })
     }
 
     /// `x: [B, N, H, D]`, `c: [B, H, D]` → `[B, N, H, D]`.
     fn forward(&self, x: &Tensor, c: &Tensor) -> Result<Tensor> {
-        let scale = self.gamma.forward(c)?; // [B, H, D]
-        let shift = self.beta.forward(c)?; // [B, H, D]
+        let scale = linear_nd(&self.gamma, c, self.kernels)?; // [B, H, D]
+        let shift = linear_nd(&self.beta, c, self.kernels)?; // [B, H, D]
+        if self.kernels.fused_for(x) {
+            return ec_kernels::ln_modulate(x, &scale, &shift, LN_EPS as f32);
+        }
         modulate(&layer_norm(x)?, &shift, &scale)
     }
 }
@@ -177,10 +232,11 @@ pub(crate) struct ParticleTransformer {
     blocks: Vec<AdaLnBlock>,
     ln_f: FinalLayer,
     head: Linear,
+    kernels: Kernels,
 }
 
 impl ParticleTransformer {
-    pub(crate) fn new(cfg: &Config, vb: VarBuilder) -> Result<Self> {
+    pub(crate) fn new(cfg: &Config, kernels: Kernels, vb: VarBuilder) -> Result<Self> {
         let d = cfg.width;
         let pos_emb = vb.get_with_hints(
             (1, cfg.horizon, d),
@@ -188,13 +244,14 @@ impl ParticleTransformer {
             Init::Randn { mean: 0.0, stdev: INIT_STD },
         )?;
         let blocks = (0..cfg.layers)
-            .map(|i| AdaLnBlock::new(cfg, vb.pp("blocks").pp(i)))
+            .map(|i| AdaLnBlock::new(cfg, kernels, vb.pp("blocks").pp(i)))
             .collect::<Result<Vec<_>>>()?;
         Ok(Self {
             pos_emb,
             blocks,
-            ln_f: FinalLayer::new(cfg, vb.pp("ln_f"))?,
+            ln_f: FinalLayer::new(cfg, kernels, vb.pp("ln_f"))?,
             head: linear_transformer(d, d, false, vb.pp("head"))?,
+            kernels,
         })
     }
 
@@ -210,6 +267,6 @@ impl ParticleTransformer {
             x = block.forward(&x, c)?; // [B, N, H, D]
         }
         let x = self.ln_f.forward(&x, c)?; // [B, N, H, D]
-        self.head.forward(&x) // [B, N, H, D]
+        linear_nd(&self.head, &x, self.kernels) // [B, N, H, D]
     }
 }

@@ -1,0 +1,292 @@
+//! Fused multi-head self-attention (no mask, no bias), forward and backward.
+//!
+//! Stock candle runs attention as a batched matmul, a softmax and another batched matmul, each
+//! over `[B, heads, T, T]`, and its batched small matmuls are slower on two threads than on one.
+//! Here one rayon task per (sample, head) does the whole head with single-threaded `gemm` calls
+//! on strided views of the packed `qkv` input: no head split, no transposes, no copies. The
+//! softmax probabilities are kept from the forward pass for the backward pass.
+
+use std::sync::Mutex;
+
+use candle_core::{CpuStorage, CustomOp1, Error, Layout, Result, Shape, Tensor};
+use rayon::prelude::*;
+
+use crate::cpu::{SendPtr, View, f32_slice, with_f32};
+use crate::sgemm::sgemm;
+
+/// `softmax(q·kᵀ/√hd)·v` for every head.
+///
+/// # Shapes
+/// - `qkv`: `[B, T, 3·D]`, the query, key and value projections side by side (`[q | k | v]`),
+///   each `D = heads · hd` wide with head `h` in columns `h·hd .. (h+1)·hd`; f32 on the CPU
+/// - returns `[B, T, D]` with the heads side by side in the same order
+pub fn attention(qkv: &Tensor, heads: usize) -> Result<Tensor> {
+    qkv.apply_op1(Attention { heads, probs: Mutex::new(None) })
+}
+
+struct Attention {
+    heads: usize,
+    /// `[B, heads, T, T]` softmax probabilities of the forward pass.
+    probs: Mutex<Option<Vec<f32>>>,
+}
+
+/// Sizes of one call.
+#[derive(Clone, Copy)]
+struct Dims {
+    b: usize,
+    t: usize,
+    d: usize,
+    heads: usize,
+    hd: usize,
+}
+
+impl Dims {
+    fn of(shape: &Shape, heads: usize) -> Result<Self> {
+        let (b, t, d3) = shape.dims3()?;
+        if heads == 0 || d3 % 3 != 0 || (d3 / 3) % heads != 0 {
+            return Err(Error::Msg(format!(
+                "attention: qkv must be [B, T, 3·D] with D divisible by heads = {heads}, got {shape:?}"
+            )));
+        }
+        let d = d3 / 3;
+        Ok(Self { b, t, d, heads, hd: d / heads })
+    }
+
+    fn scale(&self) -> f32 {
+        1.0 / (self.hd as f32).sqrt()
+    }
+
+    /// Offsets of head `h`'s q, k and v columns in sample `bi` of `qkv`.
+    fn qkv_offsets(&self, bi: usize, h: usize) -> [usize; 3] {
+        let base = bi * self.t * 3 * self.d + h * self.hd;
+        [base, base + self.d, base + 2 * self.d]
+    }
+
+    /// Offset of head `h`'s columns in sample `bi` of the output.
+    fn out_offset(&self, bi: usize, h: usize) -> usize {
+        bi * self.t * self.d + h * self.hd
+    }
+}
+
+/// `dst (+)= beta · lhs · rhs`, single-threaded (the callers run one task per head).
+///
+/// # Safety
+/// As [`sgemm`].
+#[allow(clippy::too_many_arguments)]
+unsafe fn mm(
+    m: usize,
+    n: usize,
+    k: usize,
+    dst: *mut f32,
+    dst_rs: usize,
+    accumulate: bool,
+    lhs: View,
+    rhs: View,
+    beta: f32,
+) {
+    // SAFETY: forwarded.
+    unsafe { sgemm(m, n, k, lhs, rhs, dst, dst_rs, accumulate, false) };
+    if beta != 1.0 {
+        for r in 0..m {
+            // SAFETY: row r of dst has n elements.
+            let row = unsafe { std::slice::from_raw_parts_mut(dst.add(r * dst_rs), n) };
+            row.iter_mut().for_each(|v| *v *= beta);
+        }
+    }
+}
+
+/// In-place softmax of each `t`-long row.
+fn softmax_rows(p: &mut [f32], t: usize) {
+    for row in p.chunks_exact_mut(t) {
+        let max = row.iter().copied().fold(f32::NEG_INFINITY, f32::max);
+        let mut sum = 0.0;
+        for v in row.iter_mut() {
+            *v = (*v - max).exp();
+            sum += *v;
+        }
+        let inv = 1.0 / sum;
+        row.iter_mut().for_each(|v| *v *= inv);
+    }
+}
+
+impl CustomOp1 for Attention {
+    fn name(&self) -> &'static str {
+        "ec-attention"
+    }
+
+    fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> Result<(CpuStorage, Shape)> {
+        let dm = Dims::of(l.shape(), self.heads)?;
+        let x = f32_slice(s, l, "attention qkv")?;
+        let Dims { b, t, d, heads, hd } = dm;
+        let mut out = vec![0f32; b * t * d];
+        let mut probs = vec![0f32; b * heads * t * t];
+        let out_ptr = SendPtr::new(&mut out);
+        probs.par_chunks_mut(t * t).enumerate().for_each(|(u, p)| {
+            let (bi, h) = (u / heads, u % heads);
+            let [q, k, v] = dm.qkv_offsets(bi, h);
+            // SAFETY: the views address head h of sample bi inside `x` and `p`; each task
+            // writes only its own head's columns of `out`.
+            unsafe {
+                mm(
+                    t,
+                    t,
+                    hd,
+                    p.as_mut_ptr(),
+                    t,
+                    false,
+                    View::rows(x.as_ptr().add(q), 3 * d),
+                    View::transposed(x.as_ptr().add(k), 3 * d),
+                    dm.scale(),
+                );
+            }
+            softmax_rows(p, t);
+            // SAFETY: as above.
+            unsafe {
+                mm(
+                    t,
+                    hd,
+                    t,
+                    out_ptr.at(dm.out_offset(bi, h)),
+                    d,
+                    false,
+                    View::rows(p.as_ptr(), t),
+                    View::rows(x.as_ptr().add(v), 3 * d),
+                    1.0,
+                );
+            }
+        });
+        *self.probs.lock().map_err(|_| Error::Msg("attention: poisoned cache".into()))? =
+            Some(probs);
+        Ok((CpuStorage::F32(out), Shape::from((b, t, d))))
+    }
+
+    fn bwd(&self, arg: &Tensor, _res: &Tensor, grad: &Tensor) -> Result<Option<Tensor>> {
+        let dm = Dims::of(arg.shape(), self.heads)?;
+        let Dims { b, t, d, heads, hd } = dm;
+        let guard =
+            self.probs.lock().map_err(|_| Error::Msg("attention: poisoned cache".into()))?;
+        let probs = guard
+            .as_ref()
+            .ok_or_else(|| Error::Msg("attention: backward without a forward pass".into()))?;
+        let mut dqkv = vec![0f32; b * t * 3 * d];
+        let dst = SendPtr::new(&mut dqkv);
+        with_f32(arg, "attention qkv", |x| {
+            with_f32(grad, "attention output gradient", |dout| {
+                (0..b * heads).into_par_iter().for_each_init(
+                    || vec![0f32; t * t],
+                    |dp, u| {
+                        let (bi, h) = (u / heads, u % heads);
+                        let [q, k, v] = dm.qkv_offsets(bi, h);
+                        let p = &probs[u * t * t..(u + 1) * t * t];
+                        let go = View::rows(dout[dm.out_offset(bi, h)..].as_ptr(), d);
+                        // SAFETY: views address head h of sample bi; every task writes only
+                        // its own head's q, k and v columns of `dqkv`, and its own `dp`.
+                        unsafe {
+                            // dV = Pᵀ·dO
+                            mm(
+                                t,
+                                hd,
+                                t,
+                                dst.at(v),
+                                3 * d,
+                                false,
+                                View::transposed(p.as_ptr(), t),
+                                go,
+                                1.0,
+                            );
+                            // dP = dO·Vᵀ
+                            mm(
+                                t,
+                                t,
+                                hd,
+                                dp.as_mut_ptr(),
+                                t,
+                                false,
+                                go,
+                                View::transposed(x.as_ptr().add(v), 3 * d),
+                                1.0,
+                            );
+                        }
+                        // dS = P ⊙ (dP − rowsum(P ⊙ dP))
+                        for (dp_row, p_row) in dp.chunks_exact_mut(t).zip(p.chunks_exact(t)) {
+                            let dot: f32 = dp_row.iter().zip(p_row).map(|(a, b)| a * b).sum();
+                            dp_row.iter_mut().zip(p_row).for_each(|(g, p)| *g = p * (*g - dot));
+                        }
+                        // SAFETY: as above.
+                        unsafe {
+                            // dQ = scale · dS·K
+                            mm(
+                                t,
+                                hd,
+                                t,
+                                dst.at(q),
+                                3 * d,
+                                false,
+                                View::rows(dp.as_ptr(), t),
+                                View::rows(x.as_ptr().add(k), 3 * d),
+                                dm.scale(),
+                            );
+                            // dK = scale · dSᵀ·Q
+                            mm(
+                                t,
+                                hd,
+                                t,
+                                dst.at(k),
+                                3 * d,
+                                false,
+                                View::transposed(dp.as_ptr(), t),
+                                View::rows(x.as_ptr().add(q), 3 * d),
+                                dm.scale(),
+                            );
+                        }
+                    },
+                );
+                Ok(())
+            })
+        })?;
+        Ok(Some(Tensor::from_vec(dqkv, arg.shape(), arg.device())?))
+    }
+}
+
+/// The same computation composed from candle ops (the reference the kernel is tested against).
+pub fn attention_reference(qkv: &Tensor, heads: usize) -> Result<Tensor> {
+    let (b, t, d3) = qkv.dims3()?;
+    let d = d3 / 3;
+    let hd = d / heads;
+    let split = |i: usize| -> Result<Tensor> {
+        qkv.narrow(2, i * d, d)?.reshape((b, t, heads, hd))?.transpose(1, 2)?.contiguous()
+    };
+    let q = (split(0)? * (1.0 / (hd as f64).sqrt()))?;
+    let (k, v) = (split(1)?, split(2)?);
+    let scores = q.matmul(&k.t()?)?;
+    let p = candle_core::Tensor::exp(&scores.broadcast_sub(&scores.max_keepdim(3)?)?)?;
+    let p = p.broadcast_div(&p.sum_keepdim(3)?)?;
+    p.matmul(&v)?.transpose(1, 2)?.reshape((b, t, d))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::test_util::{assert_close, grads_of, uniform};
+
+    #[test]
+    fn matches_the_composed_reference_in_values_and_gradients() -> Result<()> {
+        for (b, t, heads, hd) in [(2, 7, 2, 4), (3, 13, 4, 8), (1, 1, 1, 3)] {
+            let qkv = uniform(&[b, t, 3 * heads * hd], 1)?;
+            let w = uniform(&[b, t, heads * hd], 2)?;
+            let (y, g) = grads_of(&qkv, |x| attention(x, heads), &w)?;
+            let (y_ref, g_ref) = grads_of(&qkv, |x| attention_reference(x, heads), &w)?;
+            assert_close(&y, &y_ref, 1e-6, "attention values")?;
+            assert_close(&g, &g_ref, 1e-5, "attention qkv gradient")?;
+        }
+        Ok(())
+    }
+
+    #[test]
+    fn rejects_a_width_not_divisible_into_heads() -> Result<()> {
+        let qkv = uniform(&[1, 2, 9], 0)?;
+        let err = attention(&qkv, 2).expect_err("3 is not divisible by 2");
+        assert!(err.to_string().contains("divisible by heads"), "{err}");
+        Ok(())
+    }
+}

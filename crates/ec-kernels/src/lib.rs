@@ -1,0 +1,30 @@
+//! Fused CPU kernels for training and sampling: candle custom ops with hand-written backward
+//! passes, parallel with rayon.
+//!
+//! Stock candle 0.11 spends most of a transformer training step in single-threaded element-wise
+//! and broadcast ops and their backward passes, and in batched small matmuls that get slower on
+//! two threads (rust-stack-notes). Each kernel here replaces a chain of such ops with one pass
+//! each way. Every kernel has a `*_reference` twin composed from candle ops; the tests hold the
+//! values and gradients of the two together.
+//!
+//! All kernels take f32 tensors on the CPU; [`supported`] says whether a tensor qualifies (the
+//! callers fall back to the reference ops otherwise, e.g. for f64 checks or a GPU device).
+
+mod attention;
+mod cpu;
+mod linear;
+mod norm;
+mod pointwise;
+mod sgemm;
+#[cfg(test)]
+mod test_util;
+
+pub use attention::{attention, attention_reference};
+pub use linear::{linear, linear_reference};
+pub use norm::{ln_modulate, ln_modulate_reference};
+pub use pointwise::{bias_gelu, bias_gelu_reference, gated_residual, gated_residual_reference};
+
+/// Whether the fused kernels can run on `t` (f32 on the CPU).
+pub fn supported(t: &candle_core::Tensor) -> bool {
+    t.device().is_cpu() && t.dtype() == candle_core::DType::F32
+}

@@ -1,0 +1,305 @@
+//! Fused element-wise ops of the transformer blocks: bias + exact GELU, and the gated residual
+//! `x + gate ⊙ y` of AdaLN. Each is one parallel pass forward and one backward, where the
+//! composed candle ops take three to six mostly single-threaded passes.
+
+use candle_core::{CpuStorage, CustomOp2, CustomOp3, Error, Layout, Result, Shape, Tensor};
+use rayon::prelude::*;
+
+use crate::cpu::{SendPtr, f32_slice, with_f32};
+use crate::norm::Groups;
+
+/// Rows per rayon task of the row-parallel kernels.
+const ROWS_PER_TASK: usize = 16;
+
+const FRAC_1_SQRT_2: f32 = std::f32::consts::FRAC_1_SQRT_2;
+/// 1/√(2π)
+const INV_SQRT_2PI: f32 = 0.398_942_3;
+
+/// Exact (erf) GELU, as `candle`'s `gelu_erf` and PyTorch's `GELU()`.
+fn gelu(u: f32) -> f32 {
+    0.5 * u * (1.0 + libm::erff(u * FRAC_1_SQRT_2))
+}
+
+/// d gelu / du = Φ(u) + u·φ(u).
+fn gelu_grad(u: f32) -> f32 {
+    0.5 * (1.0 + libm::erff(u * FRAC_1_SQRT_2)) + u * INV_SQRT_2PI * (-0.5 * u * u).exp()
+}
+
+/// `gelu_erf(z + bias)`.
+///
+/// # Shapes
+/// - `z`: `[.., F]`
+/// - `bias`: `[F]`
+/// - returns the shape of `z`
+pub fn bias_gelu(z: &Tensor, bias: &Tensor) -> Result<Tensor> {
+    z.apply_op2(bias, BiasGelu)
+}
+
+/// The same computation composed from candle ops.
+pub fn bias_gelu_reference(z: &Tensor, bias: &Tensor) -> Result<Tensor> {
+    z.broadcast_add(bias)?.gelu_erf()
+}
+
+struct BiasGelu;
+
+fn features(op: &str, z: &Shape, bias: &Shape) -> Result<usize> {
+    let f = z.dims().last().copied().unwrap_or(0);
+    if bias.dims() != [f] || f == 0 {
+        return Err(Error::Msg(format!("{op}: bias must be [{f}] for input {z:?}, got {bias:?}")));
+    }
+    Ok(f)
+}
+
+impl CustomOp2 for BiasGelu {
+    fn name(&self) -> &'static str {
+        "ec-bias-gelu"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        let f = features("bias_gelu", l1.shape(), l2.shape())?;
+        let z = f32_slice(s1, l1, "bias_gelu z")?;
+        let bias = f32_slice(s2, l2, "bias_gelu bias")?;
+        let mut out = vec![0f32; z.len()];
+        out.par_chunks_mut(f * ROWS_PER_TASK).zip(z.par_chunks(f * ROWS_PER_TASK)).for_each(
+            |(y, z)| {
+                for (y, z) in y.chunks_exact_mut(f).zip(z.chunks_exact(f)) {
+                    for i in 0..f {
+                        y[i] = gelu(z[i] + bias[i]);
+                    }
+                }
+            },
+        );
+        Ok((CpuStorage::F32(out), l1.shape().clone()))
+    }
+
+    fn bwd(
+        &self,
+        z: &Tensor,
+        bias: &Tensor,
+        _res: &Tensor,
+        grad: &Tensor,
+    ) -> Result<(Option<Tensor>, Option<Tensor>)> {
+        let f = features("bias_gelu", z.shape(), bias.shape())?;
+        let mut dz = vec![0f32; z.elem_count()];
+        let dbias = with_f32(z, "bias_gelu z", |zs| {
+            with_f32(bias, "bias_gelu bias", |b| {
+                with_f32(grad, "bias_gelu gradient", |dy| {
+                    Ok(dz
+                        .par_chunks_mut(f * ROWS_PER_TASK)
+                        .zip(zs.par_chunks(f * ROWS_PER_TASK))
+                        .zip(dy.par_chunks(f * ROWS_PER_TASK))
+                        .fold(
+                            || vec![0f32; f],
+                            |mut acc, ((dz, z), dy)| {
+                                for ((dz, z), dy) in dz
+                                    .chunks_exact_mut(f)
+                                    .zip(z.chunks_exact(f))
+                                    .zip(dy.chunks_exact(f))
+                                {
+                                    for i in 0..f {
+                                        dz[i] = dy[i] * gelu_grad(z[i] + b[i]);
+                                        acc[i] += dz[i];
+                                    }
+                                }
+                                acc
+                            },
+                        )
+                        .reduce(|| vec![0f32; f], add_into))
+                })
+            })
+        })?;
+        let dev = z.device();
+        Ok((Some(Tensor::from_vec(dz, z.shape(), dev)?), Some(Tensor::from_vec(dbias, f, dev)?)))
+    }
+}
+
+fn add_into(mut a: Vec<f32>, b: Vec<f32>) -> Vec<f32> {
+    a.iter_mut().zip(&b).for_each(|(a, b)| *a += b);
+    a
+}
+
+/// `x + gate ⊙ y`, the gate given per (sample, step) and broadcast over the N tokens.
+///
+/// # Shapes
+/// - `x`, `y`: `[B, N, H, D]`
+/// - `gate`: `[B, H, D]`
+/// - returns `[B, N, H, D]`
+pub fn gated_residual(x: &Tensor, y: &Tensor, gate: &Tensor) -> Result<Tensor> {
+    x.apply_op3(y, gate, GatedResidual)
+}
+
+/// The same computation composed from candle ops.
+pub fn gated_residual_reference(x: &Tensor, y: &Tensor, gate: &Tensor) -> Result<Tensor> {
+    y.broadcast_mul(&gate.unsqueeze(1)?)? + x
+}
+
+struct GatedResidual;
+
+impl CustomOp3 for GatedResidual {
+    fn name(&self) -> &'static str {
+        "ec-gated-residual"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+        s3: &CpuStorage,
+        l3: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        if l1.shape() != l2.shape() {
+            return Err(Error::Msg(format!(
+                "gated_residual: x {:?} and y {:?} must have the same shape",
+                l1.shape(),
+                l2.shape()
+            )));
+        }
+        let gr = Groups::of("gated_residual", l1.shape(), &[l3.shape()])?;
+        let x = f32_slice(s1, l1, "gated_residual x")?;
+        let y = f32_slice(s2, l2, "gated_residual y")?;
+        let gate = f32_slice(s3, l3, "gated_residual gate")?;
+        let d = gr.d;
+        let rows_per_step = gr.n * gr.h;
+        let mut out = vec![0f32; x.len()];
+        out.par_chunks_mut(d).enumerate().for_each(|(r, o)| {
+            let g = (r / rows_per_step) * gr.h + r % gr.h;
+            let (xr, yr, gt) = (&x[r * d..(r + 1) * d], &y[r * d..(r + 1) * d], &gate[g * d..]);
+            for i in 0..d {
+                o[i] = xr[i] + gt[i] * yr[i];
+            }
+        });
+        Ok((CpuStorage::F32(out), l1.shape().clone()))
+    }
+
+    fn bwd(
+        &self,
+        _x: &Tensor,
+        y: &Tensor,
+        gate: &Tensor,
+        _res: &Tensor,
+        grad: &Tensor,
+    ) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
+        let gr = Groups::of("gated_residual", y.shape(), &[gate.shape()])?;
+        let d = gr.d;
+        let mut dy = vec![0f32; y.elem_count()];
+        let mut dgate = vec![0f32; gr.count() * d];
+        let dy_ptr = SendPtr::new(&mut dy);
+        with_f32(y, "gated_residual y", |ys| {
+            with_f32(gate, "gated_residual gate", |gate| {
+                with_f32(grad, "gated_residual gradient", |dz| {
+                    dgate.par_chunks_mut(d).enumerate().for_each(|(g, dg)| {
+                        let gt = &gate[g * d..(g + 1) * d];
+                        for r in gr.rows(g) {
+                            let (yr, dzr) = (&ys[r * d..(r + 1) * d], &dz[r * d..(r + 1) * d]);
+                            // SAFETY: row r belongs to group g only.
+                            let dyr =
+                                unsafe { std::slice::from_raw_parts_mut(dy_ptr.at(r * d), d) };
+                            for i in 0..d {
+                                dyr[i] = dzr[i] * gt[i];
+                                dg[i] += dzr[i] * yr[i];
+                            }
+                        }
+                    });
+                    Ok(())
+                })
+            })
+        })?;
+        let dev = y.device();
+        Ok((
+            Some(grad.clone()),
+            Some(Tensor::from_vec(dy, y.shape(), dev)?),
+            Some(Tensor::from_vec(dgate, (gr.b, gr.h, d), dev)?),
+        ))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::test_util::{assert_close, uniform};
+    use candle_core::Var;
+
+    #[test]
+    fn gelu_matches_known_values() {
+        // PyTorch: F.gelu(torch.tensor([-3., -1., 0., 0.5, 2.])).
+        let want = [-0.004_049_7f32, -0.158_655_25, 0.0, 0.345_731_14, 1.954_5];
+        for (u, w) in [-3f32, -1., 0., 0.5, 2.].iter().zip(want) {
+            assert!((gelu(*u) - w).abs() < 1e-5, "gelu({u}) = {} vs {w}", gelu(*u));
+        }
+        // The derivative against a central difference.
+        for u in [-2.5f32, -0.3, 0.0, 0.7, 3.1] {
+            let h = 1e-3;
+            let fd = (f64::from(gelu(u + h)) - f64::from(gelu(u - h))) / (2.0 * f64::from(h));
+            assert!((f64::from(gelu_grad(u)) - fd).abs() < 1e-3, "gelu'({u})");
+        }
+    }
+
+    #[test]
+    fn bias_gelu_matches_the_composed_reference() -> Result<()> {
+        for dims in [vec![3usize, 5, 7], vec![40, 33], vec![1, 1]] {
+            let f = *dims.last().expect("dims");
+            let z = Var::from_tensor(&(uniform(&dims, 1)? * 3.0)?)?;
+            let bias = Var::from_tensor(&uniform(&[f], 2)?)?;
+            let w = uniform(&dims, 3)?;
+            let run = |fused: bool| -> Result<Vec<Tensor>> {
+                let y = if fused { bias_gelu(&z, &bias)? } else { bias_gelu_reference(&z, &bias)? };
+                let grads = (&y * &w)?.sum_all()?.backward()?;
+                Ok(vec![
+                    y,
+                    grads.get(z.as_tensor()).expect("dz").clone(),
+                    grads.get(bias.as_tensor()).expect("dbias").clone(),
+                ])
+            };
+            for (k, (a, r)) in run(true)?.iter().zip(&run(false)?).enumerate() {
+                assert_close(a, r, 1e-5, &format!("bias_gelu output {k} (y, dz, dbias)"))?;
+            }
+        }
+        Ok(())
+    }
+
+    #[test]
+    fn gated_residual_matches_the_composed_reference() -> Result<()> {
+        for (b, n, h, d) in [(2, 3, 4, 8), (1, 1, 1, 1), (3, 9, 5, 6)] {
+            let x = Var::from_tensor(&uniform(&[b, n, h, d], 1)?)?;
+            let y = Var::from_tensor(&uniform(&[b, n, h, d], 2)?)?;
+            let gate = Var::from_tensor(&uniform(&[b, h, d], 3)?)?;
+            let w = uniform(&[b, n, h, d], 4)?;
+            let run = |fused: bool| -> Result<Vec<Tensor>> {
+                let z = if fused {
+                    gated_residual(&x, &y, &gate)?
+                } else {
+                    gated_residual_reference(&x, &y, &gate)?
+                };
+                let grads = (&z * &w)?.sum_all()?.backward()?;
+                let mut out = vec![z];
+                for v in [&x, &y, &gate] {
+                    out.push(grads.get(v.as_tensor()).expect("gradient").clone());
+                }
+                Ok(out)
+            };
+            for (k, (a, r)) in run(true)?.iter().zip(&run(false)?).enumerate() {
+                assert_close(a, r, 1e-6, &format!("gated_residual output {k}"))?;
+            }
+        }
+        Ok(())
+    }
+
+    #[test]
+    fn shape_errors_name_the_expected_shape() -> Result<()> {
+        let z = uniform(&[2, 3], 0)?;
+        let err = bias_gelu(&z, &uniform(&[2], 0)?).expect_err("bias of the wrong width");
+        assert!(err.to_string().contains("bias must be [3]"), "{err}");
+        let x = uniform(&[1, 2, 3, 4], 0)?;
+        let err = gated_residual(&x, &x, &uniform(&[1, 2, 4], 0)?).expect_err("gate shape");
+        assert!(err.to_string().contains("[1, 3, 4]"), "{err}");
+        Ok(())
+    }
+}

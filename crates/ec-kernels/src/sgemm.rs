@@ -1,0 +1,353 @@
+//! Single-precision matrix multiply with an AVX-512 micro-kernel.
+//!
+//! The `gemm` crate candle uses has only AVX2/FMA kernels on stable Rust, and its packing and
+//! threading overheads dominate at the sizes of our models (a few hundred to a few thousand
+//! rows, K = 128–1024). This is the classic blocked algorithm (Goto/BLIS): B packed into
+//! 32-column panels per K block, A into 12-row panels, a 12 × 32 register tile (24 zmm
+//! accumulators) per micro-kernel call, parallel over blocks of rows. Without AVX-512 it falls
+//! back to the `gemm` crate.
+
+use rayon::prelude::*;
+
+use crate::cpu::View;
+
+/// Rows of the register tile.
+const MR: usize = 12;
+/// Columns of the register tile (two zmm registers).
+const NR: usize = 32;
+/// Depth of a K block (the packed B block stays in L2).
+const KC: usize = 256;
+/// Most rows per task (a multiple of MR).
+const MC: usize = 96;
+
+/// Rows per task for `m` rows: at most [`MC`], small enough that every thread gets about four
+/// blocks when `m` is small.
+fn block_rows(m: usize, parallel: bool) -> usize {
+    if !parallel {
+        return MC;
+    }
+    let per = m.div_ceil(4 * rayon::current_num_threads());
+    (per.div_ceil(MR) * MR).clamp(MR, MC)
+}
+
+/// Whether this CPU runs the AVX-512 kernel.
+pub(crate) fn has_avx512() -> bool {
+    #[cfg(target_arch = "x86_64")]
+    {
+        std::arch::is_x86_feature_detected!("avx512f")
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    {
+        false
+    }
+}
+
+/// `C[m × n] (+)= A[m × k] · B[k × n]`, C row-major with row stride `ldc`.
+///
+/// `parallel` splits the rows over rayon's pool; pass `false` inside tasks that are already
+/// parallel.
+///
+/// # Safety
+/// The views must address `m × k` and `k × n` valid elements and `c` `m` rows of `n` valid
+/// elements; `c` must not alias the inputs or be accessed by another thread meanwhile.
+#[allow(clippy::too_many_arguments)]
+pub(crate) unsafe fn sgemm(
+    m: usize,
+    n: usize,
+    k: usize,
+    a: View,
+    b: View,
+    c: *mut f32,
+    ldc: usize,
+    accumulate: bool,
+    parallel: bool,
+) {
+    if m == 0 || n == 0 {
+        return;
+    }
+    if k == 0 {
+        if !accumulate {
+            for r in 0..m {
+                // SAFETY: row r of C has n valid elements (caller's contract).
+                unsafe { std::ptr::write_bytes(c.add(r * ldc), 0, n) };
+            }
+        }
+        return;
+    }
+    #[cfg(target_arch = "x86_64")]
+    if has_avx512() {
+        // SAFETY: forwarded contract; AVX-512 checked above.
+        unsafe { avx512::sgemm(m, n, k, a, b, c, ldc, accumulate, parallel) };
+        return;
+    }
+    let threads = if parallel { rayon::current_num_threads() } else { 1 };
+    let par = if threads > 1 { gemm::Parallelism::Rayon(threads) } else { gemm::Parallelism::None };
+    // SAFETY: forwarded contract; gemm's strides are (column, row).
+    unsafe {
+        gemm::gemm(
+            m,
+            n,
+            k,
+            c,
+            1,
+            ldc as isize,
+            accumulate,
+            a.ptr,
+            a.cs as isize,
+            a.rs as isize,
+            b.ptr,
+            b.cs as isize,
+            b.rs as isize,
+            1.0,
+            1.0,
+            false,
+            false,
+            false,
+            par,
+        )
+    }
+}
+
+/// Packs rows `k0..k0+kc` of B into `NR`-column panels, k-major inside a panel, zero-padded.
+fn pack_b(b: View, k0: usize, kc: usize, n: usize, out: &mut Vec<f32>) {
+    let panels = n.div_ceil(NR);
+    out.clear();
+    out.resize(panels * kc * NR, 0.0);
+    for (p, panel) in out.chunks_exact_mut(kc * NR).enumerate() {
+        let j0 = p * NR;
+        let w = NR.min(n - j0);
+        for kk in 0..kc {
+            let dst = &mut panel[kk * NR..kk * NR + w];
+            // SAFETY: (k0 + kk, j0 + j) lies inside B's k × n (caller's contract of sgemm).
+            unsafe {
+                let row = b.ptr.add((k0 + kk) * b.rs + j0 * b.cs);
+                if b.cs == 1 {
+                    std::ptr::copy_nonoverlapping(row, dst.as_mut_ptr(), w);
+                } else {
+                    for (j, d) in dst.iter_mut().enumerate() {
+                        *d = *row.add(j * b.cs);
+                    }
+                }
+            }
+        }
+    }
+}
+
+/// Packs rows `i0..i0+mc`, depth `k0..k0+kc` of A into `MR`-row panels, k-major, zero-padded.
+fn pack_a(a: View, i0: usize, mc: usize, k0: usize, kc: usize, out: &mut Vec<f32>) {
+    let panels = mc.div_ceil(MR);
+    out.clear();
+    out.resize(panels * kc * MR, 0.0);
+    for (p, panel) in out.chunks_exact_mut(kc * MR).enumerate() {
+        let r0 = i0 + p * MR;
+        let h = MR.min(i0 + mc - r0);
+        for r in 0..h {
+            // SAFETY: (r0 + r, k0 + kk) lies inside A's m × k.
+            unsafe {
+                let src = a.ptr.add((r0 + r) * a.rs + k0 * a.cs);
+                for kk in 0..kc {
+                    *panel.get_unchecked_mut(kk * MR + r) = *src.add(kk * a.cs);
+                }
+            }
+        }
+    }
+}
+
+#[cfg(target_arch = "x86_64")]
+mod avx512 {
+    use super::*;
+    use std::arch::x86_64::*;
+
+    #[derive(Clone, Copy)]
+    struct CPtr(*mut f32);
+    // SAFETY: tasks write disjoint row blocks of C.
+    unsafe impl Send for CPtr {}
+    // SAFETY: as above.
+    unsafe impl Sync for CPtr {}
+    impl CPtr {
+        fn at(self, off: usize) -> *mut f32 {
+            // SAFETY: callers stay inside C.
+            unsafe { self.0.add(off) }
+        }
+    }
+
+    /// See [`super::sgemm`].
+    #[allow(clippy::too_many_arguments)]
+    pub(super) unsafe fn sgemm(
+        m: usize,
+        n: usize,
+        k: usize,
+        a: View,
+        b: View,
+        c: *mut f32,
+        ldc: usize,
+        accumulate: bool,
+        parallel: bool,
+    ) {
+        let c = CPtr(c);
+        let mut bpack = Vec::new();
+        let mcb = block_rows(m, parallel);
+        let blocks = m.div_ceil(mcb);
+        for k0 in (0..k).step_by(KC) {
+            let kc = KC.min(k - k0);
+            pack_b(b, k0, kc, n, &mut bpack);
+            let acc = accumulate || k0 > 0;
+            let bp = &bpack;
+            let run = |blk: usize, apack: &mut Vec<f32>| {
+                let i0 = blk * mcb;
+                let mc = mcb.min(m - i0);
+                pack_a(a, i0, mc, k0, kc, apack);
+                for (pi, ap) in apack.chunks_exact(kc * MR).enumerate() {
+                    let r0 = i0 + pi * MR;
+                    let h = MR.min(m - r0);
+                    for (pj, bpn) in bp.chunks_exact(kc * NR).enumerate() {
+                        let j0 = pj * NR;
+                        let w = NR.min(n - j0);
+                        // SAFETY: the tile (r0.., j0..) of h × w lies inside C; AVX-512 was
+                        // detected by the caller.
+                        unsafe {
+                            kernel(
+                                kc,
+                                ap.as_ptr(),
+                                bpn.as_ptr(),
+                                c.at(r0 * ldc + j0),
+                                ldc,
+                                h,
+                                w,
+                                acc,
+                            )
+                        };
+                    }
+                }
+            };
+            if parallel && blocks > 1 {
+                (0..blocks).into_par_iter().for_each_init(Vec::new, |ap, blk| run(blk, ap));
+            } else {
+                let mut ap = Vec::new();
+                (0..blocks).for_each(|blk| run(blk, &mut ap));
+            }
+        }
+    }
+
+    /// One `h × w` (≤ 12 × 32) tile of C from a packed A panel and a packed B panel.
+    #[target_feature(enable = "avx512f")]
+    #[allow(clippy::too_many_arguments)]
+    unsafe fn kernel(
+        kc: usize,
+        a: *const f32,
+        b: *const f32,
+        c: *mut f32,
+        ldc: usize,
+        h: usize,
+        w: usize,
+        accumulate: bool,
+    ) {
+        // Twelve rows of two zmm accumulators, named so that they stay in registers (an array
+        // indexed in a loop is kept on the stack).
+        macro_rules! tile {
+            ($($c0:ident $c1:ident $r:literal),*) => {{
+                $(let mut $c0 = _mm512_setzero_ps(); let mut $c1 = _mm512_setzero_ps();)*
+                // SAFETY: the packed panels hold kc · MR and kc · NR elements.
+                unsafe {
+                    for kk in 0..kc {
+                        let b0 = _mm512_loadu_ps(b.add(kk * NR));
+                        let b1 = _mm512_loadu_ps(b.add(kk * NR + 16));
+                        let ak = a.add(kk * MR);
+                        $(
+                            let av = _mm512_set1_ps(*ak.add($r));
+                            $c0 = _mm512_fmadd_ps(av, b0, $c0);
+                            $c1 = _mm512_fmadd_ps(av, b1, $c1);
+                        )*
+                    }
+                }
+                [$([$c0, $c1]),*]
+            }};
+        }
+        let acc = tile!(
+            c00 c01 0, c10 c11 1, c20 c21 2, c30 c31 3, c40 c41 4, c50 c51 5,
+            c60 c61 6, c70 c71 7, c80 c81 8, c90 c91 9, ca0 ca1 10, cb0 cb1 11
+        );
+        // Masks for a partial tile's columns.
+        let mask = |lo: usize| -> __mmask16 {
+            let cols = w.saturating_sub(lo).min(16);
+            if cols == 16 { 0xffff } else { ((1u32 << cols) - 1) as __mmask16 }
+        };
+        let (m0, m1) = (mask(0), mask(16));
+        for (r, acc_r) in acc.iter().enumerate().take(h) {
+            // SAFETY: row r of the tile has w valid elements at c + r·ldc; masked lanes are
+            // neither read nor written.
+            unsafe {
+                let row = c.add(r * ldc);
+                for (half, (&v, m)) in acc_r.iter().zip([m0, m1]).enumerate() {
+                    if m == 0 {
+                        continue;
+                    }
+                    let p = row.add(16 * half);
+                    let v =
+                        if accumulate { _mm512_add_ps(v, _mm512_maskz_loadu_ps(m, p)) } else { v };
+                    _mm512_mask_storeu_ps(p, m, v);
+                }
+            }
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use rand::{Rng, SeedableRng};
+
+    fn naive(m: usize, n: usize, k: usize, a: View, b: View) -> Vec<f64> {
+        let mut c = vec![0f64; m * n];
+        for i in 0..m {
+            for j in 0..n {
+                let mut s = 0f64;
+                for kk in 0..k {
+                    // SAFETY: inside the test matrices.
+                    unsafe {
+                        s += f64::from(*a.ptr.add(i * a.rs + kk * a.cs))
+                            * f64::from(*b.ptr.add(kk * b.rs + j * b.cs));
+                    }
+                }
+                c[i * n + j] = s;
+            }
+        }
+        c
+    }
+
+    #[test]
+    fn matches_a_naive_product_for_every_layout_and_edge() {
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(5);
+        for &(m, n, k) in &[(1, 1, 1), (13, 33, 7), (96, 64, 256), (200, 45, 300), (7, 130, 513)] {
+            let av: Vec<f32> = (0..m * k).map(|_| rng.random_range(-1.0..1.0)).collect();
+            let bv: Vec<f32> = (0..k * n).map(|_| rng.random_range(-1.0..1.0)).collect();
+            for (ta, tb) in [(false, false), (true, false), (false, true), (true, true)] {
+                let a =
+                    if ta { View::transposed(av.as_ptr(), m) } else { View::rows(av.as_ptr(), k) };
+                let b =
+                    if tb { View::transposed(bv.as_ptr(), k) } else { View::rows(bv.as_ptr(), n) };
+                let want = naive(m, n, k, a, b);
+                for (accumulate, parallel) in [(false, true), (true, false)] {
+                    let ldc = n + 3;
+                    let mut c = vec![0.5f32; m * ldc];
+                    // SAFETY: the views and C match the sizes above.
+                    unsafe { sgemm(m, n, k, a, b, c.as_mut_ptr(), ldc, accumulate, parallel) };
+                    for i in 0..m {
+                        for j in 0..ldc {
+                            let got = f64::from(c[i * ldc + j]);
+                            let w = if j >= n {
+                                0.5
+                            } else {
+                                want[i * n + j] + if accumulate { 0.5 } else { 0.0 }
+                            };
+                            assert!(
+                                (got - w).abs() < 1e-4,
+                                "{m}×{n}×{k} ta={ta} tb={tb} acc={accumulate}: c[{i},{j}] = {got} vs {w}"
+                            );
+                        }
+                    }
+                }
+            }
+        }
+    }
+}
