@@ -6,6 +6,7 @@
 
 mod bench;
 mod collect;
+mod dlp;
 mod kitchen;
 mod policy;
 mod reproduce;
@@ -54,6 +55,14 @@ enum Cmd {
     Train(policy::TrainArgs),
     /// Evaluate a trained policy with MPC on fresh evaluation episodes.
     Eval(policy::EvalArgs),
+    /// Train Deep Latent Particles on dataset images (resumes an interrupted run).
+    TrainDlp(dlp::TrainDlpArgs),
+    /// Add DLP particles (and the goal's) to an episode dataset.
+    Encode(dlp::EncodeArgs),
+    /// PNGs of original, keypoints, reconstruction, foreground and background.
+    DlpViz(dlp::DlpVizArgs),
+    /// Held-out PSNR and cube coverage of a trained DLP.
+    DlpEval(dlp::DlpEvalArgs),
 }
 
 /// candle runs its element-wise ops on a pool of spinning threads of its own, beside rayon's
@@ -81,5 +90,9 @@ fn main() -> anyhow::Result<()> {
         Cmd::Viz(a) => viz::viz(a),
         Cmd::Train(a) => policy::train(a),
         Cmd::Eval(a) => policy::eval(a),
+        Cmd::TrainDlp(a) => dlp::train_dlp(a),
+        Cmd::Encode(a) => dlp::encode(a),
+        Cmd::DlpViz(a) => dlp::dlp_viz(a),
+        Cmd::DlpEval(a) => dlp::dlp_eval(a),
     }
 }

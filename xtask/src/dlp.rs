@@ -1,0 +1,505 @@
+//! `train-dlp`, `encode`, `dlp-viz`, `dlp-eval`: Deep Latent Particles on episode datasets
+//! (ec-dlp).
+
+use anyhow::{Context, Result, bail};
+use candle_core::{Device, Tensor};
+use clap::Args;
+use ec_data::dataset::{Dataset, FieldData, FieldSpec};
+use ec_dlp::Config;
+use ec_dlp::data::{ImageSet, load_splits};
+use ec_dlp::train::{TRAINER_STATE, Trainer, load_model, new_model, save_model};
+use indicatif::{ProgressBar, ProgressStyle};
+use std::io::Write;
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+/// Layout of a DLP training directory.
+const CHECKPOINT_DIR: &str = "checkpoint";
+const BEST_DIR: &str = "best";
+const LAST_DIR: &str = "last";
+const LOG_FILE: &str = "log.jsonl";
+const LOSS_PNG: &str = "loss.png";
+/// Name of the group `encode` adds, and its fields.
+const PARTICLES_GROUP: &str = "particles";
+
+/// candle asks for the number of physical cores (reading /proc/cpuinfo) in every matmul unless
+/// RAYON_NUM_THREADS is set: set it once, before any worker thread starts.
+fn pin_threads() {
+    if std::env::var_os("RAYON_NUM_THREADS").is_none() {
+        let n = std::thread::available_parallelism().map_or(1, |n| n.get());
+        // SAFETY: called at the start of the verb, before this process starts other threads.
+        unsafe { std::env::set_var("RAYON_NUM_THREADS", n.to_string()) };
+    }
+}
+
+#[derive(Args, Debug)]
+pub struct TrainDlpArgs {
+    /// Episode datasets with `images` (from `collect --images R`); several are pooled.
+    #[arg(long, num_args = 1.., required = true)]
+    pub data: Vec<PathBuf>,
+    /// Model preset: `cpu` (64×64) or `paper` (128×128).
+    #[arg(long, default_value = "cpu")]
+    pub preset: String,
+    /// Epochs in total (a resumed run continues up to this).
+    #[arg(long, default_value_t = 60)]
+    pub epochs: usize,
+    /// Override the preset's batch size.
+    #[arg(long)]
+    pub batch: Option<usize>,
+    /// Stop (with a checkpoint) after this many minutes of training; resume later.
+    #[arg(long)]
+    pub max_minutes: Option<f64>,
+    /// Training directory (checkpoint/, best/, last/, log.jsonl, loss.png). Resumes if it holds
+    /// a checkpoint.
+    #[arg(long)]
+    pub out: PathBuf,
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    #[arg(long, default_value_t = 200)]
+    pub checkpoint_every: usize,
+    #[arg(long, default_value_t = 10)]
+    pub log_every: usize,
+    /// Validation images per epoch (from the held-out episodes).
+    #[arg(long, default_value_t = 512)]
+    pub val_images: usize,
+}
+
+fn open_all(paths: &[PathBuf]) -> Result<Vec<Dataset>> {
+    paths
+        .iter()
+        .map(|p| Dataset::open(p).with_context(|| format!("opening {}", p.display())))
+        .collect()
+}
+
+/// `loss.png` from `log.jsonl`: total and reconstruction loss per step, validation loss.
+fn write_loss_plot(dir: &Path) -> Result<()> {
+    let text = std::fs::read_to_string(dir.join(LOG_FILE)).unwrap_or_default();
+    let (mut total, mut rec, mut val) = (Vec::new(), Vec::new(), Vec::new());
+    for line in text.lines() {
+        let Ok(v) = serde_json::from_str::<serde_json::Value>(line) else { continue };
+        let step = v["step"].as_f64().unwrap_or(0.0);
+        if let Some(l) = v["val_loss"].as_f64() {
+            val.push((step, l));
+        } else if let (Some(t), Some(r)) = (v["total"].as_f64(), v["rec"].as_f64()) {
+            total.push((step, t));
+            rec.push((step, r));
+        }
+    }
+    let img =
+        ec_render::io::line_chart(&[("total", total), ("rec", rec), ("val", val)], 640, 360, true);
+    ec_render::io::save_png(&dir.join(LOSS_PNG), &img)?;
+    Ok(())
+}
+
+/// Keeps the log lines of steps a checkpoint covers (a killed run may have logged past it).
+fn trim_log(path: &Path, step: usize) -> Result<()> {
+    let Ok(text) = std::fs::read_to_string(path) else { return Ok(()) };
+    let kept: Vec<&str> = text
+        .lines()
+        .filter(|l| {
+            serde_json::from_str::<serde_json::Value>(l)
+                .ok()
+                .and_then(|v| v["step"].as_u64())
+                .is_some_and(|s| s as usize <= step)
+        })
+        .collect();
+    let mut out = kept.join("\n");
+    if !out.is_empty() {
+        out.push('\n');
+    }
+    ec_data::atomic::write_atomic(path, out.as_bytes())?;
+    Ok(())
+}
+
+pub fn train_dlp(a: TrainDlpArgs) -> Result<()> {
+    pin_threads();
+    let dev = Device::Cpu;
+    std::fs::create_dir_all(&a.out)?;
+    let ckpt = a.out.join(CHECKPOINT_DIR);
+    let (mut trainer, varmap, model) = if ckpt.join(TRAINER_STATE).exists() {
+        let (t, vm, m) = Trainer::load(&ckpt, &dev)?;
+        println!("resuming {} at epoch {} step {}", ckpt.display(), t.epoch, t.step);
+        trim_log(&a.out.join(LOG_FILE), t.step)?;
+        (t, vm, m)
+    } else {
+        let mut cfg = Config::preset(&a.preset).map_err(anyhow::Error::msg)?;
+        if let Some(b) = a.batch {
+            cfg.batch = b;
+        }
+        cfg.validate().map_err(anyhow::Error::msg)?;
+        let (vm, m) = new_model(&cfg, a.seed, &dev)?;
+        let t = Trainer::new(&cfg, &vm, a.seed)?;
+        (t, vm, m)
+    };
+    let cfg = trainer.cfg.clone();
+    std::fs::write(a.out.join("config.json"), serde_json::to_vec_pretty(&cfg)?)?;
+    let datasets = open_all(&a.data)?;
+    let refs: Vec<&Dataset> = datasets.iter().collect();
+    let splits = load_splits(&refs, cfg.image_size, a.seed)?;
+    let spe = trainer.steps_per_epoch(splits.train.len());
+    if spe == 0 {
+        bail!("{} training images are fewer than one batch of {}", splits.train.len(), cfg.batch);
+    }
+    let n_params: usize = varmap.all_vars().iter().map(|v| v.elem_count()).sum();
+    println!(
+        "DLP {}×{}, M={} L={}: {n_params} parameters; {} train / {} val images, {spe} steps per epoch of batch {}",
+        cfg.image_size,
+        cfg.image_size,
+        cfg.n_kp_enc,
+        cfg.n_kp_prior,
+        splits.train.len(),
+        splits.val.len(),
+        cfg.batch
+    );
+    let total = (a.epochs * spe) as u64;
+    let pb = ProgressBar::new(total);
+    pb.set_style(
+        ProgressStyle::with_template("train-dlp [{bar:30}] {pos}/{len} steps ETA {eta} {msg}")
+            .unwrap_or_else(|_| ProgressStyle::default_bar())
+            .progress_chars("=> "),
+    );
+    pb.set_position(trainer.step as u64);
+    let mut log =
+        std::fs::OpenOptions::new().create(true).append(true).open(a.out.join(LOG_FILE))?;
+    let t0 = Instant::now();
+    let mut step_ms = Vec::new();
+    let save_all = |t: &Trainer| -> Result<()> {
+        t.save(&ckpt)?;
+        save_model(&a.out.join(LAST_DIR), &t.cfg, &varmap)?;
+        write_loss_plot(&a.out)?;
+        Ok(())
+    };
+    while trainer.epoch < a.epochs {
+        if trainer.step_in_epoch >= spe {
+            let v = trainer.validate(&model, &splits.val, a.val_images, &dev)?;
+            writeln!(log, "{}", serde_json::to_string(&v)?)?;
+            pb.println(format!(
+                "epoch {}: val loss {:.2}, rec {:.2}, PSNR {:.2} dB",
+                v.epoch, v.val_loss, v.val_rec, v.val_psnr
+            ));
+            if trainer.best_val.is_none_or(|b| v.val_loss < b) {
+                trainer.best_val = Some(v.val_loss);
+                save_model(&a.out.join(BEST_DIR), &cfg, &varmap)?;
+            }
+            trainer.end_epoch();
+            save_all(&trainer)?;
+            continue;
+        }
+        let ts = Instant::now();
+        let x = splits.train.batch(&trainer.next_batch(splits.train.len()), &dev)?;
+        let s = trainer.train_step(&model, &x)?;
+        step_ms.push(ts.elapsed().as_secs_f64() * 1e3);
+        pb.set_position(trainer.step as u64);
+        if trainer.step.is_multiple_of(a.log_every) {
+            writeln!(log, "{}", serde_json::to_string(&s)?)?;
+            let recent = &step_ms[step_ms.len().saturating_sub(20)..];
+            let ms = recent.iter().sum::<f64>() / recent.len() as f64;
+            let l = s.loss;
+            pb.set_message(format!(
+                "ep {} loss {:.1} rec {:.1} ch {:.1} off {:.1} sc {:.1} d {:.2} on {:.2} f {:.1} | {ms:.0} ms/step",
+                s.epoch, l.total, l.rec, l.chamfer, l.offset, l.scale, l.depth, l.obj_on, l.features
+            ));
+        }
+        if trainer.step.is_multiple_of(a.checkpoint_every) {
+            save_all(&trainer)?;
+        }
+        if a.max_minutes.is_some_and(|m| t0.elapsed().as_secs_f64() > m * 60.0) {
+            save_all(&trainer)?;
+            pb.abandon_with_message("time limit: checkpoint written, rerun to resume");
+            return Ok(());
+        }
+    }
+    save_all(&trainer)?;
+    pb.finish_with_message("done");
+    let mean_ms = step_ms.iter().sum::<f64>() / step_ms.len().max(1) as f64;
+    println!(
+        "trained to epoch {} step {} in {:.1} min ({mean_ms:.0} ms/step this run); best val loss {:?}",
+        trainer.epoch,
+        trainer.step,
+        t0.elapsed().as_secs_f64() / 60.0,
+        trainer.best_val
+    );
+    Ok(())
+}
+
+#[derive(Args, Debug)]
+pub struct EncodeArgs {
+    /// Model directory (`best/` or `last/` of a train-dlp run).
+    #[arg(long)]
+    pub dlp: PathBuf,
+    /// Episode dataset with `images` and `goal_images`.
+    #[arg(long)]
+    pub data: PathBuf,
+    /// Dataset to write: `--data` itself (adds the group in place) or a new directory (the
+    /// dataset is copied there first).
+    #[arg(long)]
+    pub out: PathBuf,
+    /// Images per forward pass.
+    #[arg(long, default_value_t = 64)]
+    pub batch: usize,
+}
+
+/// Copies the files of a dataset (dataset.json and every shard it lists) into `out`.
+fn copy_dataset(ds: &Dataset, out: &Path) -> Result<()> {
+    if out.join("dataset.json").exists() {
+        bail!(
+            "{} already holds a dataset; pass it as --data and --out to add particles in place",
+            out.display()
+        );
+    }
+    std::fs::create_dir_all(out)?;
+    for g in &ds.meta().groups {
+        for s in &g.shards {
+            std::fs::copy(ds.dir().join(&s.file), out.join(&s.file))
+                .with_context(|| format!("copying {}", s.file))?;
+        }
+    }
+    std::fs::copy(ds.dir().join("dataset.json"), out.join("dataset.json"))?;
+    Ok(())
+}
+
+/// Encodes u8 images `[N, 3, R, R]` in batches: `[N, M, F]` f32.
+fn encode_images(
+    model: &ec_dlp::Dlp,
+    pixels: &[u8],
+    res: usize,
+    batch: usize,
+    dev: &Device,
+) -> Result<Vec<f32>> {
+    let per = 3 * res * res;
+    let n = pixels.len() / per;
+    let mut out = Vec::new();
+    for start in (0..n).step_by(batch.max(1)) {
+        let end = (start + batch).min(n);
+        let v: Vec<f32> =
+            pixels[start * per..end * per].iter().map(|&p| f32::from(p) / 255.0).collect();
+        let x = Tensor::from_vec(v, (end - start, 3, res, res), dev)?;
+        out.extend(model.encode(&x)?.flatten_all()?.to_vec1::<f32>()?);
+    }
+    Ok(out)
+}
+
+pub fn encode(a: EncodeArgs) -> Result<()> {
+    pin_threads();
+    let dev = Device::Cpu;
+    let (cfg, _vm, model) = load_model(&a.dlp, &dev)?;
+    let src = Dataset::open(&a.data)?;
+    let res = cfg.image_size;
+    let spec = src.field_spec("images").context("the dataset has no 'images' field")?.clone();
+    if spec.shape[1..] != [3, res, res] {
+        bail!("images are {:?} per step, the model wants [V, 3, {res}, {res}]", spec.shape);
+    }
+    let views = spec.shape[0];
+    let in_place =
+        std::fs::canonicalize(&a.data)? == std::fs::canonicalize(&a.out).unwrap_or_default();
+    if !in_place {
+        copy_dataset(&src, &a.out)?;
+    }
+    let (m, f) = (cfg.n_kp_enc, cfg.particle_dim());
+    let fields = vec![
+        FieldSpec::step_f32("particles", vec![views, m, f]),
+        FieldSpec::episode_f32("goal_particles", vec![views, m, f]),
+    ];
+    let pb = ProgressBar::new(src.num_episodes() as u64);
+    let t0 = Instant::now();
+    let mut images = 0usize;
+    let fill = |ep: usize| -> ec_data::dataset::Result<Vec<(String, FieldData)>> {
+        let wrap = ec_data::dataset::DatasetError::external;
+        let len = src.episode_len(ep);
+        let px = src.read_u8("images", ep, 0..len)?;
+        let goal = src.read_u8("goal_images", ep, 0..1)?;
+        let p = encode_images(&model, &px, res, a.batch, &dev).map_err(|e| wrap(e.to_string()))?;
+        let g =
+            encode_images(&model, &goal, res, a.batch, &dev).map_err(|e| wrap(e.to_string()))?;
+        images += len * views + views;
+        pb.inc(1);
+        Ok(vec![
+            ("particles".into(), FieldData::F32(p)),
+            ("goal_particles".into(), FieldData::F32(g)),
+        ])
+    };
+    let exists = src.meta().group(PARTICLES_GROUP).is_some();
+    if exists {
+        Dataset::replace_group(&a.out, PARTICLES_GROUP, fields, fill)?;
+    } else {
+        Dataset::add_group(&a.out, PARTICLES_GROUP, fields, fill)?;
+    }
+    pb.finish_and_clear();
+    let dt = t0.elapsed().as_secs_f64();
+    println!(
+        "encoded {images} images in {dt:.1} s ({:.1} images/s): group '{PARTICLES_GROUP}' (particles [T, {views}, {m}, {f}], goal_particles [{views}, {m}, {f}]) in {}",
+        images as f64 / dt,
+        a.out.display()
+    );
+    Ok(())
+}
+
+#[derive(Args, Debug)]
+pub struct DlpVizArgs {
+    #[arg(long)]
+    pub dlp: PathBuf,
+    #[arg(long)]
+    pub data: PathBuf,
+    /// Episodes to show (first step of each, both views).
+    #[arg(long, num_args = 1.., default_values_t = [0usize])]
+    pub episodes: Vec<usize>,
+    /// Steps per episode, evenly spaced.
+    #[arg(long, default_value_t = 1)]
+    pub steps: usize,
+    #[arg(long)]
+    pub out: PathBuf,
+}
+
+/// u8 CHW from f32 CHW in [0, 1].
+fn to_u8(v: &[f32]) -> Vec<u8> {
+    v.iter().map(|&x| (x.clamp(0.0, 1.0) * 255.0).round() as u8).collect()
+}
+
+/// Draws a cross of `color` at (row, col) into an upscaled CHW image.
+fn cross(img: &mut [u8], side: usize, row: f32, col: f32, color: [u8; 3]) {
+    let (r, c) = (row.round() as i64, col.round() as i64);
+    for d in -3i64..=3 {
+        for (y, x) in [(r + d, c), (r, c + d)] {
+            if y >= 0 && x >= 0 && (y as usize) < side && (x as usize) < side {
+                for ch in 0..3 {
+                    img[(ch * side + y as usize) * side + x as usize] = color[ch];
+                }
+            }
+        }
+    }
+}
+
+pub fn dlp_viz(a: DlpVizArgs) -> Result<()> {
+    pin_threads();
+    let dev = Device::Cpu;
+    let (cfg, _vm, model) = load_model(&a.dlp, &dev)?;
+    let ds = Dataset::open(&a.data)?;
+    std::fs::create_dir_all(&a.out)?;
+    let r = cfg.image_size;
+    let scale = 4u32;
+    for &ep in &a.episodes {
+        let len = ds.episode_len(ep);
+        let px = ds.read_u8("images", ep, 0..len)?;
+        let per = 3 * r * r;
+        let n_img = px.len() / per;
+        let views = n_img / len;
+        let steps: Vec<usize> = (0..a.steps.max(1)).map(|k| k * len / a.steps.max(1)).collect();
+        for &t in &steps {
+            for v in 0..views {
+                let i = t * views + v;
+                let img = &px[i * per..(i + 1) * per];
+                let x = Tensor::from_vec(
+                    img.iter().map(|&p| f32::from(p) / 255.0).collect::<Vec<_>>(),
+                    (1, 3, r, r),
+                    &dev,
+                )?;
+                let o = model.forward(&x, ec_dlp::Phase::NORMAL, None)?;
+                let bg_only = o.bg.flatten_all()?.to_vec1::<f32>()?;
+                let rec = o.rec.flatten_all()?.to_vec1::<f32>()?;
+                let fg = o.fg.flatten_all()?.to_vec1::<f32>()?;
+                let z = o.z.flatten_all()?.to_vec1::<f32>()?;
+                let on = o.obj_on.flatten_all()?.to_vec1::<f32>()?;
+                let up = |chw: &[u8]| {
+                    ec_render::io::planar_to_image(chw, r as u32)
+                        .map(|i| ec_render::io::upscale(&i, scale))
+                };
+                // Keypoints on the upscaled original: green if transparency > 0.5, else red.
+                let big = up(img)?;
+                let side = r * scale as usize;
+                let mut kp: Vec<u8> = vec![0; 3 * side * side];
+                for (k, p) in big.pixels().enumerate() {
+                    for ch in 0..3 {
+                        kp[ch * side * side + k] = p.0[ch];
+                    }
+                }
+                for k in 0..cfg.n_kp_enc {
+                    let to_px = |u: f32| {
+                        (u + 1.0) / 2.0 * (r - 1) as f32 * scale as f32 + scale as f32 / 2.0
+                    };
+                    let color = if on[k] > 0.5 { [0, 220, 0] } else { [220, 0, 0] };
+                    cross(&mut kp, side, to_px(z[2 * k]), to_px(z[2 * k + 1]), color);
+                }
+                let mut cells = vec![big, ec_render::io::planar_to_image(&kp, side as u32)?];
+                for (label, v) in [("rec", &rec), ("fg", &fg), ("bg", &bg_only)] {
+                    let mut c = up(&to_u8(v))?;
+                    ec_render::io::draw_label(&mut c, 2, 2, label, 1);
+                    cells.push(c);
+                }
+                let grid = ec_render::io::grid(&cells, cells.len(), 4);
+                let path = a.out.join(format!("ep{ep}-t{t}-v{v}.png"));
+                ec_render::io::save_png(&path, &grid)?;
+                println!("wrote {}", path.display());
+            }
+        }
+    }
+    Ok(())
+}
+
+#[derive(Args, Debug)]
+pub struct DlpEvalArgs {
+    #[arg(long)]
+    pub dlp: PathBuf,
+    /// Datasets the model was trained on (the same split seed gives the held-out episodes).
+    #[arg(long, num_args = 1.., required = true)]
+    pub data: Vec<PathBuf>,
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    #[arg(long, default_value_t = 1000)]
+    pub images: usize,
+    /// Distance in pixels within which a particle counts as on a cube.
+    #[arg(long, default_value_t = 2.0)]
+    pub radius: f32,
+}
+
+/// Held-out PSNR and cube coverage: for every cube whose centre projects into the image, is
+/// there a particle with transparency > 0.5 within `radius` pixels?
+pub fn dlp_eval(a: DlpEvalArgs) -> Result<()> {
+    pin_threads();
+    let dev = Device::Cpu;
+    let (cfg, _vm, model) = load_model(&a.dlp, &dev)?;
+    let datasets = open_all(&a.data)?;
+    let refs: Vec<&Dataset> = datasets.iter().collect();
+    let val: ImageSet = load_splits(&refs, cfg.image_size, a.seed)?.val;
+    let cams = ec_render::Camera::paper_views();
+    let n = val.len().min(a.images);
+    let r = cfg.image_size;
+    let (mut se, mut covered, mut cubes) = (0f64, 0usize, 0usize);
+    let t0 = Instant::now();
+    for start in (0..n).step_by(32) {
+        let idx: Vec<usize> = (start..(start + 32).min(n)).collect();
+        let x = val.batch(&idx, &dev)?;
+        let o = model.forward(&x, ec_dlp::Phase::NORMAL, None)?;
+        let mse = (&x - o.rec.clamp(0.0, 1.0)?)?.sqr()?.mean((1, 2, 3))?.to_vec1::<f32>()?;
+        se += mse.iter().map(|&v| f64::from(v)).sum::<f64>();
+        let z = o.z.flatten_all()?.to_vec1::<f32>()?;
+        let on = o.obj_on.flatten_all()?.to_vec1::<f32>()?;
+        for (b, &i) in idx.iter().enumerate() {
+            let rf = val.refs[i];
+            let ds = &datasets[rf.dataset];
+            let poses = ds.read_f32("object_poses", rf.episode, rf.step..rf.step + 1)?;
+            let m = cfg.n_kp_enc;
+            for pose in poses.chunks(7) {
+                let p = glam::Vec3::new(pose[0], pose[1], pose[2]);
+                // Camera pixels have centres at +0.5; DLP pixel k is centre k.
+                let Some((col, row)) = cams[rf.view].project(p, r as u32) else { continue };
+                let (row, col) = (row - 0.5, col - 0.5);
+                cubes += 1;
+                let hit = (0..m).any(|k| {
+                    let j = b * m + k;
+                    let to_px = |u: f32| (u + 1.0) / 2.0 * (r - 1) as f32;
+                    let (dy, dx) = (to_px(z[2 * j]) - row, to_px(z[2 * j + 1]) - col);
+                    on[j] > 0.5 && (dy * dy + dx * dx).sqrt() <= a.radius
+                });
+                covered += usize::from(hit);
+            }
+        }
+    }
+    let psnr = -10.0 * (se / n.max(1) as f64).max(1e-12).log10();
+    println!(
+        "{n} held-out images: PSNR {psnr:.2} dB; cubes with a particle (transparency > 0.5) within {} px: {covered}/{cubes} = {:.1}% ({:.1} s)",
+        a.radius,
+        100.0 * covered as f64 / cubes.max(1) as f64,
+        t0.elapsed().as_secs_f64()
+    );
+    Ok(())
+}
