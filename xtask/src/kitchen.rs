@@ -20,10 +20,10 @@ use std::time::Instant;
 pub fn kitchen_camera() -> Camera {
     Camera {
         name: "kitchen".to_owned(),
-        eye: Vec3::new(-0.55, -0.30, 1.85),
-        target: Vec3::new(0.62, 0.02, 1.12),
+        eye: Vec3::new(-0.85, -0.20, 1.95),
+        target: Vec3::new(0.62, 0.05, 1.12),
         up: Vec3::Z,
-        fov_y_deg: 52.0,
+        fov_y_deg: 48.0,
     }
 }
 

@@ -14,7 +14,7 @@ fn main() {
     while !env.is_done() {
         let a = ex.act(&env);
         env.step(&a).expect("step");
-        if env.steps() % every == 0 {
+        if env.steps().is_multiple_of(every) {
             let (g, _) = env.grip_site();
             let s = env.object_state();
             println!(

@@ -127,6 +127,8 @@ pub struct KitchenEnv {
 /// pressed against its carcass by a contact and a joint limit at once is overconstrained and
 /// goes NaN with stiff contacts); everything touches the robot and the kettle.
 const KITCHEN_GROUP: Group = Group::GROUP_2;
+/// A fixed box of the layout: centre and half extents.
+type FixedBox = ([f32; 3], [f32; 3]);
 const OBJECT_GROUP: Group = Group::GROUP_3;
 const KETTLE_GROUP: Group = Group::GROUP_4;
 
@@ -343,7 +345,7 @@ impl KitchenEnv {
         w.integration_parameters.static_contact_softness.natural_frequency = p.contact_frequency;
         let f = p.kitchen_friction;
         // Fixed kitchen.
-        let fixed: Vec<(([f32; 3], [f32; 3]), u128)> = vec![
+        let fixed: [(FixedBox, u128); 9] = [
             (FLOOR, tag::FLOOR),
             (PEDESTAL, tag::PEDESTAL),
             (COUNTER, tag::COUNTER),
@@ -557,8 +559,8 @@ impl KitchenEnv {
     pub fn object_state(&self) -> [f64; OBJECT_STATE_DIM] {
         let o = &self.objects;
         let mut s = [0.0; OBJECT_STATE_DIM];
-        for i in 0..4 {
-            s[i] = self.joint_coord(&o.knobs[i]);
+        for (v, k) in s.iter_mut().zip(&o.knobs) {
+            *v = self.joint_coord(k);
         }
         s[4] = self.joint_coord(&o.switch);
         s[5] = self.joint_coord(&o.slide);
@@ -761,10 +763,10 @@ mod tests {
         let e = env(3);
         let fk = e.kinematics().forward(&e.arm_q());
         let phys = e.robot().link_poses(e.world());
-        for i in 0..7 {
-            let d = (fk.links[i + 1].translation - phys[i].translation).length();
+        for (i, p) in phys.iter().enumerate() {
+            let d = (fk.links[i + 1].translation - p.translation).length();
             let r = DQuat::from_mat3(&fk.links[i + 1].matrix3)
-                .angle_between(DQuat::from_mat3(&phys[i].matrix3));
+                .angle_between(DQuat::from_mat3(&p.matrix3));
             assert!(d < 1e-5 && r < 1e-4, "link {}: {d} m, {r} rad", i + 1);
         }
         // The reset pose is the home pose plus at most the configured noise.
@@ -842,8 +844,7 @@ mod tests {
         // Values outside [−1, 1] are clipped, not rejected.
         e.step(&[5.0; ACTION_DIM]).expect("clipped");
         // A finished episode refuses further steps.
-        let mut cfg = KitchenConfig::default();
-        cfg.episode_len = 2;
+        let cfg = KitchenConfig { episode_len: 2, ..Default::default() };
         let mut e = KitchenEnv::new(cfg).expect("env");
         e.step(&[0.0; ACTION_DIM]).expect("1");
         e.step(&[0.0; ACTION_DIM]).expect("2");

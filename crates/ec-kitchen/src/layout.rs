@@ -110,29 +110,30 @@ pub const KETTLE_HANDLE_Z: f32 = 0.198;
 /// Kettle mass, kg (an empty 1.7 l kettle).
 pub const KETTLE_MASS: f32 = 1.0;
 
-/// Colours.
+/// Colours (albedos; the renderer's four lights and ambient brighten an upward face about
+/// 2.2×, so albedos stay below 0.45 to keep from saturating).
 pub mod colors {
     use super::Rgb;
-    pub const FLOOR: Rgb = [0.30, 0.28, 0.26];
-    pub const COUNTER: Rgb = [0.80, 0.78, 0.72];
-    pub const WALL: Rgb = [0.62, 0.66, 0.70];
-    pub const PEDESTAL: Rgb = [0.30, 0.30, 0.32];
-    pub const COOKTOP: Rgb = [0.12, 0.12, 0.13];
-    pub const BURNER_OFF: Rgb = [0.28, 0.28, 0.30];
-    pub const BURNER_ON: Rgb = [0.95, 0.20, 0.05];
-    pub const KNOB: Rgb = [0.85, 0.85, 0.88];
-    pub const KNOB_RING: Rgb = [0.45, 0.45, 0.50];
-    pub const SWITCH_PANEL: Rgb = [0.92, 0.92, 0.90];
-    pub const SWITCH_LEVER: Rgb = [0.15, 0.35, 0.85];
-    pub const LAMP_OFF: Rgb = [0.35, 0.35, 0.30];
-    pub const LAMP_ON: Rgb = [1.0, 0.95, 0.45];
-    pub const CABINET: Rgb = [0.55, 0.40, 0.25];
-    pub const SLIDE_DOOR: Rgb = [0.20, 0.55, 0.35];
-    pub const HINGE_DOOR: Rgb = [0.70, 0.52, 0.32];
-    pub const HANDLE: Rgb = [0.75, 0.75, 0.78];
-    pub const MICROWAVE: Rgb = [0.90, 0.90, 0.92];
-    pub const MICRO_DOOR: Rgb = [0.10, 0.10, 0.12];
-    pub const KETTLE: Rgb = [0.85, 0.25, 0.20];
-    pub const ARM: Rgb = [0.92, 0.92, 0.94];
-    pub const HAND: Rgb = [0.25, 0.25, 0.27];
+    pub const FLOOR: Rgb = [0.135, 0.126, 0.117];
+    pub const COUNTER: Rgb = [0.36, 0.351, 0.324];
+    pub const WALL: Rgb = [0.279, 0.297, 0.315];
+    pub const PEDESTAL: Rgb = [0.135, 0.135, 0.144];
+    pub const COOKTOP: Rgb = [0.054, 0.054, 0.059];
+    pub const BURNER_OFF: Rgb = [0.126, 0.126, 0.135];
+    pub const BURNER_ON: Rgb = [0.427, 0.09, 0.023];
+    pub const KNOB: Rgb = [0.383, 0.383, 0.396];
+    pub const KNOB_RING: Rgb = [0.203, 0.203, 0.225];
+    pub const SWITCH_PANEL: Rgb = [0.414, 0.414, 0.405];
+    pub const SWITCH_LEVER: Rgb = [0.068, 0.158, 0.383];
+    pub const LAMP_OFF: Rgb = [0.158, 0.158, 0.135];
+    pub const LAMP_ON: Rgb = [0.45, 0.427, 0.203];
+    pub const CABINET: Rgb = [0.248, 0.18, 0.113];
+    pub const SLIDE_DOOR: Rgb = [0.09, 0.248, 0.158];
+    pub const HINGE_DOOR: Rgb = [0.315, 0.234, 0.144];
+    pub const HANDLE: Rgb = [0.338, 0.338, 0.351];
+    pub const MICROWAVE: Rgb = [0.405, 0.405, 0.414];
+    pub const MICRO_DOOR: Rgb = [0.045, 0.045, 0.054];
+    pub const KETTLE: Rgb = [0.383, 0.113, 0.09];
+    pub const ARM: Rgb = [0.414, 0.414, 0.423];
+    pub const HAND: Rgb = [0.113, 0.113, 0.122];
 }

@@ -64,7 +64,7 @@ impl RandomPolicy {
 
 enum Policy {
     Expert(Box<Expert>),
-    Random(RandomPolicy),
+    Random(Box<RandomPolicy>),
 }
 
 /// One recorded episode (per-step arrays have `len` rows).
@@ -123,7 +123,7 @@ pub fn run_episodes(
                 PolicyKind::Expert => {
                     Policy::Expert(Box::new(Expert::new(e, s, ExpertParams::default())))
                 }
-                PolicyKind::Random => Policy::Random(RandomPolicy::new(s)),
+                PolicyKind::Random => Policy::Random(Box::new(RandomPolicy::new(s))),
             })
             .collect();
         let mut recs: Vec<Recorded> = envs
@@ -330,8 +330,7 @@ mod tests {
 
     #[test]
     fn collected_dataset_reopens_with_goals_and_variable_lengths() {
-        let mut cfg = KitchenConfig::default();
-        cfg.episode_len = 6;
+        let cfg = KitchenConfig { episode_len: 6, ..Default::default() };
         let dir = tempfile::tempdir().expect("tempdir");
         let out = dir.path().join("kitchen");
         let m = collect_dataset(
