@@ -12,6 +12,7 @@ use candle_core::{CpuStorage, CustomOp1, Error, Layout, Result, Shape, Tensor};
 use rayon::prelude::*;
 
 use crate::cpu::{SendPtr, View, f32_slice, with_f32};
+use crate::math;
 use crate::sgemm::sgemm;
 
 /// `softmax(q·kᵀ/√hd)·v` for every head.
@@ -97,15 +98,56 @@ unsafe fn mm(
 
 /// In-place softmax of each `t`-long row.
 fn softmax_rows(p: &mut [f32], t: usize) {
+    #[cfg(target_arch = "x86_64")]
+    if crate::sgemm::has_avx512() {
+        // SAFETY: AVX-512 detected.
+        return unsafe { softmax_rows_x16(p, t) };
+    }
     for row in p.chunks_exact_mut(t) {
         let max = row.iter().copied().fold(f32::NEG_INFINITY, f32::max);
-        let mut sum = 0.0;
-        for v in row.iter_mut() {
-            *v = (*v - max).exp();
-            sum += *v;
-        }
-        let inv = 1.0 / sum;
+        row.iter_mut().for_each(|v| *v = math::exp(*v - max));
+        let inv = 1.0 / row.iter().sum::<f32>();
         row.iter_mut().for_each(|v| *v *= inv);
+    }
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
+fn softmax_rows_x16(p: &mut [f32], t: usize) {
+    use std::arch::x86_64::*;
+    let mask = |j: usize| -> __mmask16 {
+        let n = (t - j).min(16);
+        if n == 16 { 0xffff } else { ((1u32 << n) - 1) as __mmask16 }
+    };
+    for row in p.chunks_exact_mut(t) {
+        let ptr = row.as_mut_ptr();
+        // SAFETY: masked lanes stay inside the row of t elements.
+        unsafe {
+            let mut mx = _mm512_set1_ps(f32::NEG_INFINITY);
+            for j in (0..t).step_by(16) {
+                let v =
+                    _mm512_mask_loadu_ps(_mm512_set1_ps(f32::NEG_INFINITY), mask(j), ptr.add(j));
+                mx = _mm512_max_ps(mx, v);
+            }
+            let mx = _mm512_set1_ps(_mm512_reduce_max_ps(mx));
+            let mut sum = _mm512_setzero_ps();
+            for j in (0..t).step_by(16) {
+                let m = mask(j);
+                let e = math::x16::exp(_mm512_sub_ps(_mm512_maskz_loadu_ps(m, ptr.add(j)), mx));
+                let e = _mm512_maskz_mov_ps(m, e);
+                sum = _mm512_add_ps(sum, e);
+                _mm512_mask_storeu_ps(ptr.add(j), m, e);
+            }
+            let inv = _mm512_set1_ps(1.0 / _mm512_reduce_add_ps(sum));
+            for j in (0..t).step_by(16) {
+                let m = mask(j);
+                _mm512_mask_storeu_ps(
+                    ptr.add(j),
+                    m,
+                    _mm512_mul_ps(_mm512_maskz_loadu_ps(m, ptr.add(j)), inv),
+                );
+            }
+        }
     }
 }
 

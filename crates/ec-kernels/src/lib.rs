@@ -13,6 +13,7 @@
 mod attention;
 mod cpu;
 mod linear;
+mod math;
 mod norm;
 mod pointwise;
 mod sgemm;

@@ -6,6 +6,7 @@ use candle_core::{CpuStorage, CustomOp2, CustomOp3, Error, Layout, Result, Shape
 use rayon::prelude::*;
 
 use crate::cpu::{SendPtr, f32_slice, with_f32};
+use crate::math;
 use crate::norm::Groups;
 
 /// Rows per rayon task of the row-parallel kernels.
@@ -16,13 +17,107 @@ const FRAC_1_SQRT_2: f32 = std::f32::consts::FRAC_1_SQRT_2;
 const INV_SQRT_2PI: f32 = 0.398_942_3;
 
 /// Exact (erf) GELU, as `candle`'s `gelu_erf` and PyTorch's `GELU()`.
+#[inline(always)]
 fn gelu(u: f32) -> f32 {
-    0.5 * u * (1.0 + libm::erff(u * FRAC_1_SQRT_2))
+    0.5 * u * (1.0 + math::erf(u * FRAC_1_SQRT_2))
 }
 
 /// d gelu / du = Φ(u) + u·φ(u).
+#[inline(always)]
 fn gelu_grad(u: f32) -> f32 {
-    0.5 * (1.0 + libm::erff(u * FRAC_1_SQRT_2)) + u * INV_SQRT_2PI * (-0.5 * u * u).exp()
+    0.5 * (1.0 + math::erf(u * FRAC_1_SQRT_2)) + u * INV_SQRT_2PI * math::exp(-0.5 * u * u)
+}
+
+/// `y = gelu(z + bias)` row by row (`bias.len()` columns).
+fn gelu_rows(z: &[f32], bias: &[f32], y: &mut [f32]) {
+    #[cfg(target_arch = "x86_64")]
+    if crate::sgemm::has_avx512() {
+        // SAFETY: AVX-512 detected.
+        return unsafe { wide::gelu_rows(z, bias, y) };
+    }
+    let f = bias.len();
+    for (y, z) in y.chunks_exact_mut(f).zip(z.chunks_exact(f)) {
+        for ((y, z), b) in y.iter_mut().zip(z).zip(bias) {
+            *y = gelu(z + b);
+        }
+    }
+}
+
+/// `dz = dy · gelu'(z + bias)` row by row, `acc += dz` summed over rows.
+fn gelu_grad_rows(z: &[f32], bias: &[f32], dy: &[f32], dz: &mut [f32], acc: &mut [f32]) {
+    #[cfg(target_arch = "x86_64")]
+    if crate::sgemm::has_avx512() {
+        // SAFETY: AVX-512 detected.
+        return unsafe { wide::gelu_grad_rows(z, bias, dy, dz, acc) };
+    }
+    let f = bias.len();
+    for ((dz, z), dy) in dz.chunks_exact_mut(f).zip(z.chunks_exact(f)).zip(dy.chunks_exact(f)) {
+        for ((((dz, z), dy), b), acc) in dz.iter_mut().zip(z).zip(dy).zip(bias).zip(acc.iter_mut())
+        {
+            *dz = dy * gelu_grad(z + b);
+            *acc += *dz;
+        }
+    }
+}
+
+#[cfg(target_arch = "x86_64")]
+mod wide {
+    use crate::math::x16;
+    use std::arch::x86_64::*;
+
+    /// Lanes of `f` columns: full 16-lane blocks, then a masked tail.
+    fn mask(f: usize, j: usize) -> __mmask16 {
+        let n = (f - j).min(16);
+        if n == 16 { 0xffff } else { ((1u32 << n) - 1) as __mmask16 }
+    }
+
+    #[target_feature(enable = "avx512f")]
+    pub(super) fn gelu_rows(z: &[f32], bias: &[f32], y: &mut [f32]) {
+        let f = bias.len();
+        for (y, z) in y.chunks_exact_mut(f).zip(z.chunks_exact(f)) {
+            for j in (0..f).step_by(16) {
+                let m = mask(f, j);
+                // SAFETY: masked lanes stay inside the rows of f elements.
+                unsafe {
+                    let u = _mm512_add_ps(
+                        _mm512_maskz_loadu_ps(m, z.as_ptr().add(j)),
+                        _mm512_maskz_loadu_ps(m, bias.as_ptr().add(j)),
+                    );
+                    _mm512_mask_storeu_ps(y.as_mut_ptr().add(j), m, x16::gelu_and_grad(u).0);
+                }
+            }
+        }
+    }
+
+    #[target_feature(enable = "avx512f")]
+    pub(super) fn gelu_grad_rows(
+        z: &[f32],
+        bias: &[f32],
+        dy: &[f32],
+        dz: &mut [f32],
+        acc: &mut [f32],
+    ) {
+        let f = bias.len();
+        for ((dz, z), dy) in dz.chunks_exact_mut(f).zip(z.chunks_exact(f)).zip(dy.chunks_exact(f)) {
+            for j in (0..f).step_by(16) {
+                let m = mask(f, j);
+                // SAFETY: as above.
+                unsafe {
+                    let u = _mm512_add_ps(
+                        _mm512_maskz_loadu_ps(m, z.as_ptr().add(j)),
+                        _mm512_maskz_loadu_ps(m, bias.as_ptr().add(j)),
+                    );
+                    let g = _mm512_mul_ps(
+                        _mm512_maskz_loadu_ps(m, dy.as_ptr().add(j)),
+                        x16::gelu_and_grad(u).1,
+                    );
+                    _mm512_mask_storeu_ps(dz.as_mut_ptr().add(j), m, g);
+                    let a = acc.as_mut_ptr().add(j);
+                    _mm512_mask_storeu_ps(a, m, _mm512_add_ps(_mm512_maskz_loadu_ps(m, a), g));
+                }
+            }
+        }
+    }
 }
 
 /// `gelu_erf(z + bias)`.
@@ -66,15 +161,9 @@ impl CustomOp2 for BiasGelu {
         let z = f32_slice(s1, l1, "bias_gelu z")?;
         let bias = f32_slice(s2, l2, "bias_gelu bias")?;
         let mut out = vec![0f32; z.len()];
-        out.par_chunks_mut(f * ROWS_PER_TASK).zip(z.par_chunks(f * ROWS_PER_TASK)).for_each(
-            |(y, z)| {
-                for (y, z) in y.chunks_exact_mut(f).zip(z.chunks_exact(f)) {
-                    for i in 0..f {
-                        y[i] = gelu(z[i] + bias[i]);
-                    }
-                }
-            },
-        );
+        out.par_chunks_mut(f * ROWS_PER_TASK)
+            .zip(z.par_chunks(f * ROWS_PER_TASK))
+            .for_each(|(y, z)| gelu_rows(z, bias, y));
         Ok((CpuStorage::F32(out), l1.shape().clone()))
     }
 
@@ -97,16 +186,7 @@ impl CustomOp2 for BiasGelu {
                         .fold(
                             || vec![0f32; f],
                             |mut acc, ((dz, z), dy)| {
-                                for ((dz, z), dy) in dz
-                                    .chunks_exact_mut(f)
-                                    .zip(z.chunks_exact(f))
-                                    .zip(dy.chunks_exact(f))
-                                {
-                                    for i in 0..f {
-                                        dz[i] = dy[i] * gelu_grad(z[i] + b[i]);
-                                        acc[i] += dz[i];
-                                    }
-                                }
+                                gelu_grad_rows(z, b, dy, dz, &mut acc);
                                 acc
                             },
                         )

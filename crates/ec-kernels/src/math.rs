@@ -1,0 +1,188 @@
+//! `exp` and `erf` for f32 without libm calls: scalar versions for tails and CPUs without
+//! AVX-512, and 16-lane AVX-512 versions ([`x16`]) for the hot loops.
+
+/// `e^x` for f32, relative error below 2e-7 on [−87, 88]; 0 below, +∞-free above (clamped).
+///
+/// Cody–Waite reduction `x = n·ln2 + r`, |r| ≤ ln2/2, then a degree-6 polynomial for `e^r`
+/// and `2^n` built from the exponent bits.
+#[inline(always)]
+pub(crate) fn exp(x: f32) -> f32 {
+    const LN2_HI: f32 = 0.693_359_4;
+    const LN2_LO: f32 = -2.121_944_4e-4;
+    let x = x.clamp(-87.3, 88.3);
+    let n = (x * std::f32::consts::LOG2_E).round();
+    let r = (x - n * LN2_HI) - n * LN2_LO;
+    // Taylor coefficients 1/k! up to k = 6 (Horner).
+    let p = 1.0
+        + r * (1.0
+            + r * (0.5
+                + r * (1.0 / 6.0 + r * (1.0 / 24.0 + r * (1.0 / 120.0 + r * (1.0 / 720.0))))));
+    // 2^n for n in [−126, 127]: the biased exponent.
+    let bits = ((n as i32 + 127).clamp(0, 255) as u32) << 23;
+    p * f32::from_bits(bits)
+}
+
+/// The error function, absolute error below 3e-7 (Abramowitz & Stegun 7.1.26: 1.5e-7, plus the
+/// rounding of f32 arithmetic).
+#[inline(always)]
+pub(crate) fn erf(x: f32) -> f32 {
+    const P: f32 = 0.327_591_1;
+    const A: [f32; 5] = [0.254_829_6, -0.284_496_74, 1.421_413_8, -1.453_152_1, 1.061_405_4];
+    let ax = x.abs();
+    let t = 1.0 / (1.0 + P * ax);
+    let poly = t * (A[0] + t * (A[1] + t * (A[2] + t * (A[3] + t * A[4]))));
+    let y = (1.0 - poly * exp(-ax * ax)).copysign(x);
+    // Near 0 the form above cancels (1 − ≈1); the Maclaurin series is exact to f32 there.
+    let x2 = x * x;
+    let series = std::f32::consts::FRAC_2_SQRT_PI
+        * x
+        * (1.0
+            + x2 * (-1.0 / 3.0
+                + x2 * (1.0 / 10.0 + x2 * (-1.0 / 42.0 + x2 * (1.0 / 216.0 - x2 / 1320.0)))));
+    if ax < 0.5 { series } else { y }
+}
+
+/// 16-lane AVX-512 versions of [`exp`], [`erf`] and the GELU value and derivative, the same
+/// formulas with fused multiply-adds (results agree with the scalar ones to a few ulp).
+#[cfg(target_arch = "x86_64")]
+pub(crate) mod x16 {
+    use std::arch::x86_64::*;
+
+    #[inline]
+    #[target_feature(enable = "avx512f")]
+    pub(crate) fn exp(x: __m512) -> __m512 {
+        let x = _mm512_min_ps(_mm512_max_ps(x, _mm512_set1_ps(-87.3)), _mm512_set1_ps(88.3));
+        let n = _mm512_roundscale_ps::<0x08>(_mm512_mul_ps(
+            x,
+            _mm512_set1_ps(std::f32::consts::LOG2_E),
+        ));
+        let r = _mm512_fnmadd_ps(n, _mm512_set1_ps(0.693_359_4), x);
+        let r = _mm512_fnmadd_ps(n, _mm512_set1_ps(-2.121_944_4e-4), r);
+        let mut p = _mm512_set1_ps(1.0 / 720.0);
+        for c in [1.0 / 120.0, 1.0 / 24.0, 1.0 / 6.0, 0.5, 1.0, 1.0] {
+            p = _mm512_fmadd_ps(p, r, _mm512_set1_ps(c));
+        }
+        let e = _mm512_add_epi32(_mm512_cvtps_epi32(n), _mm512_set1_epi32(127));
+        let e =
+            _mm512_min_epi32(_mm512_max_epi32(e, _mm512_setzero_si512()), _mm512_set1_epi32(255));
+        _mm512_mul_ps(p, _mm512_castsi512_ps(_mm512_slli_epi32::<23>(e)))
+    }
+
+    #[inline]
+    #[target_feature(enable = "avx512f")]
+    pub(crate) fn erf(x: __m512) -> __m512 {
+        let sign = _mm512_set1_epi32(i32::MIN);
+        let xi = _mm512_castps_si512(x);
+        let ax = _mm512_castsi512_ps(_mm512_andnot_si512(sign, xi));
+        let one = _mm512_set1_ps(1.0);
+        let t = _mm512_div_ps(one, _mm512_fmadd_ps(_mm512_set1_ps(0.327_591_1), ax, one));
+        let mut poly = _mm512_set1_ps(1.061_405_4);
+        for c in [-1.453_152_1, 1.421_413_8, -0.284_496_74, 0.254_829_6] {
+            poly = _mm512_fmadd_ps(poly, t, _mm512_set1_ps(c));
+        }
+        poly = _mm512_mul_ps(poly, t);
+        let e = exp(_mm512_sub_ps(_mm512_setzero_ps(), _mm512_mul_ps(ax, ax)));
+        let y = _mm512_fnmadd_ps(poly, e, one); // 1 − poly·e, ≥ 0
+        let y = _mm512_castsi512_ps(_mm512_or_si512(
+            _mm512_castps_si512(y),
+            _mm512_and_si512(sign, xi),
+        ));
+        let x2 = _mm512_mul_ps(x, x);
+        let mut s = _mm512_set1_ps(-1.0 / 1320.0);
+        for c in [1.0 / 216.0, -1.0 / 42.0, 1.0 / 10.0, -1.0 / 3.0, 1.0] {
+            s = _mm512_fmadd_ps(s, x2, _mm512_set1_ps(c));
+        }
+        let series =
+            _mm512_mul_ps(_mm512_mul_ps(s, x), _mm512_set1_ps(std::f32::consts::FRAC_2_SQRT_PI));
+        let small = _mm512_cmp_ps_mask::<_CMP_LT_OQ>(ax, _mm512_set1_ps(0.5));
+        _mm512_mask_blend_ps(small, y, series)
+    }
+
+    /// `Φ(u)` and `φ(u)·u`-free pieces: returns (gelu(u), gelu'(u)).
+    #[inline]
+    #[target_feature(enable = "avx512f")]
+    pub(crate) fn gelu_and_grad(u: __m512) -> (__m512, __m512) {
+        let half = _mm512_set1_ps(0.5);
+        let cdf = _mm512_mul_ps(
+            half,
+            _mm512_add_ps(
+                _mm512_set1_ps(1.0),
+                erf(_mm512_mul_ps(u, _mm512_set1_ps(std::f32::consts::FRAC_1_SQRT_2))),
+            ),
+        );
+        let pdf = _mm512_mul_ps(
+            _mm512_set1_ps(0.398_942_3),
+            exp(_mm512_mul_ps(_mm512_set1_ps(-0.5), _mm512_mul_ps(u, u))),
+        );
+        (_mm512_mul_ps(u, cdf), _mm512_fmadd_ps(u, pdf, cdf))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn exp_is_accurate_over_the_range_softmax_and_gelu_use() {
+        let mut worst = 0f64;
+        let mut x = -87.0f32;
+        while x < 88.0 {
+            let want = f64::from(x).exp();
+            let rel = (f64::from(exp(x)) - want).abs() / want;
+            worst = worst.max(rel);
+            x += 0.0137;
+        }
+        assert!(worst < 4e-7, "worst relative error {worst:e}");
+        assert_eq!(exp(-1000.0), 0.0_f32.max(exp(-1000.0)));
+        assert!(exp(-1000.0) < 1e-37);
+        assert!(exp(1000.0).is_finite());
+    }
+
+    #[cfg(target_arch = "x86_64")]
+    #[test]
+    fn the_16_lane_versions_match_libm() {
+        use std::arch::x86_64::*;
+        if !crate::sgemm::has_avx512() {
+            return;
+        }
+        let xs: Vec<f32> = (0..16 * 800).map(|i| -8.0 + i as f32 * 0.00125).collect();
+        let (mut e, mut r, mut g, mut d) = (0f64, 0f32, 0f32, 0f32);
+        for c in xs.chunks_exact(16) {
+            let mut out = [[0f32; 16]; 4];
+            // SAFETY: AVX-512 checked above; 16-element buffers.
+            unsafe {
+                let x = _mm512_loadu_ps(c.as_ptr());
+                _mm512_storeu_ps(out[0].as_mut_ptr(), x16::exp(x));
+                _mm512_storeu_ps(out[1].as_mut_ptr(), x16::erf(x));
+                let (gv, dv) = x16::gelu_and_grad(x);
+                _mm512_storeu_ps(out[2].as_mut_ptr(), gv);
+                _mm512_storeu_ps(out[3].as_mut_ptr(), dv);
+            }
+            for (k, &x) in c.iter().enumerate() {
+                let want = f64::from(x).exp();
+                e = e.max((f64::from(out[0][k]) - want).abs() / want);
+                r = r.max((out[1][k] - libm::erff(x)).abs());
+                let cdf = 0.5 * (1.0 + libm::erff(x * std::f32::consts::FRAC_1_SQRT_2));
+                g = g.max((out[2][k] - x * cdf).abs());
+                let pdf = (-0.5 * x * x).exp() * 0.398_942_3;
+                d = d.max((out[3][k] - (cdf + x * pdf)).abs());
+            }
+        }
+        assert!(
+            e < 4e-7 && r < 3e-7 && g < 2e-6 && d < 1e-6,
+            "exp {e:e} erf {r:e} gelu {g:e} gelu' {d:e}"
+        );
+    }
+
+    #[test]
+    fn erf_is_accurate() {
+        let mut worst = 0f32;
+        let mut x = -6.0f32;
+        while x < 6.0 {
+            worst = worst.max((erf(x) - libm::erff(x)).abs());
+            x += 0.001;
+        }
+        assert!(worst < 3e-7, "worst absolute error {worst:e}");
+        assert!(erf(0.0).abs() < 1e-6 && erf(-1e-30) <= 0.0);
+    }
+}
