@@ -53,6 +53,9 @@ pub struct TrainArgs {
     pub checkpoint_every: usize,
     #[arg(long, default_value_t = 100)]
     pub log_every: usize,
+    /// Adam learning rate (the original's 8e-5 by default).
+    #[arg(long)]
+    pub lr: Option<f64>,
 }
 
 /// `loss.png` from `log.jsonl`: the weighted loss and the first-action loss, log scale.
@@ -94,13 +97,28 @@ pub fn train(a: TrainArgs) -> Result<()> {
     net_cfg.horizon = horizon;
     let diffusion_cfg = DiffusionConfig::paper(horizon, ad, k * f);
     let diffusion = Diffusion::new(diffusion_cfg.clone(), &dev)?;
-    let train_cfg = TrainConfig::paper();
+    let mut train_cfg = TrainConfig::paper();
+    if let Some(lr) = a.lr {
+        if !(lr > 0.0 && lr.is_finite()) {
+            bail!("--lr must be a positive number, got {lr}");
+        }
+        train_cfg.lr = lr;
+    }
     let varmap = VarMap::new();
     let net =
         Denoiser::new(&net_cfg, seeded_var_builder(&varmap, train_cfg.seed, DType::F32, &dev))?;
     std::fs::create_dir_all(&a.out)?;
     let mut trainer = if a.out.join(TRAINER_STATE).exists() {
         let t = Trainer::load(&a.out, &varmap, &dev)?;
+        if t.cfg != train_cfg {
+            bail!(
+                "{} holds a run trained with {:?}; resuming it with {:?} would mix two runs \
+                 (pass the same options, or another --out)",
+                a.out.display(),
+                t.cfg,
+                train_cfg
+            );
+        }
         println!("resuming {} at step {}", a.out.display(), t.step);
         t
     } else {
@@ -287,6 +305,7 @@ mod tests {
             out: out.to_path_buf(),
             checkpoint_every: 2,
             log_every: 1,
+            lr: None,
         }
     }
 
