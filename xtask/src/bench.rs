@@ -19,6 +19,10 @@ pub enum BenchWhat {
     Denoiser,
     /// Kitchen environment steps per second (random actions), without and with rendering.
     Kitchen,
+    /// The 4-layer conv net of `shared/bench/torch_cnn_ref.py` (3→32→64→128→256, k3 s2 p1,
+    /// ReLU, loss mean(y²), batch 32) at 64 and 128 px: forward and forward + backward, with
+    /// our kernels and with candle's conv2d.
+    Conv,
 }
 
 #[derive(Args, Debug)]
@@ -37,6 +41,99 @@ pub struct BenchArgs {
     /// `bench denoiser`: which configurations (paper, cpu).
     #[arg(long, value_delimiter = ',', default_value = "cpu")]
     pub configs: Vec<String>,
+    /// `bench denoiser`: the fused kernels (default) or candle's composed ops.
+    #[arg(long, value_enum, default_value = "fused")]
+    pub kernels: KernelChoice,
+}
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq, ValueEnum)]
+pub enum KernelChoice {
+    Fused,
+    Reference,
+}
+
+/// Median wall time of `iters` calls after one warm-up call.
+fn median_seconds(iters: usize, mut f: impl FnMut() -> Result<()>) -> Result<f64> {
+    f()?;
+    let mut ts = Vec::with_capacity(iters);
+    for _ in 0..iters.max(1) {
+        let t0 = Instant::now();
+        f()?;
+        ts.push(t0.elapsed().as_secs_f64());
+    }
+    ts.sort_by(f64::total_cmp);
+    Ok(ts[ts.len() / 2])
+}
+
+fn bench_conv(a: &BenchArgs) -> Result<()> {
+    use candle_core::{DType, Tensor, Var};
+    let iters = a.steps.clamp(1, 20);
+    let mut layers = Vec::new();
+    let mut c = 3;
+    for (i, o) in [32usize, 64, 128, 256].into_iter().enumerate() {
+        let bound = 1.0 / ((c * 9) as f64).sqrt();
+        let w = Var::from_tensor(&seeded_uniform(&[o, c, 3, 3], bound, i as u64)?)?;
+        let b = Var::from_tensor(&seeded_uniform(&[o], bound, 10 + i as u64)?)?;
+        layers.push((w, b));
+        c = o;
+    }
+    let net = |x: &Tensor, ours: bool| -> candle_core::Result<Tensor> {
+        let mut h = x.clone();
+        for (w, b) in &layers {
+            h = if ours {
+                ec_kernels::conv2d(&h, w, Some(b), 2, 1)?
+            } else {
+                ec_kernels::conv2d_reference(&h, w, Some(b), 2, 1)?
+            }
+            .relu()?;
+        }
+        Ok(h)
+    };
+    let mut rows = Vec::new();
+    for res in [64usize, 128] {
+        let x = seeded_uniform(&[32, 3, res, res], 1.0, 99)?;
+        for (name, ours) in [("ec-kernels", true), ("candle", false)] {
+            let fwd = median_seconds(iters, || {
+                std::hint::black_box(net(&x, ours)?.to_dtype(DType::F32)?);
+                Ok(())
+            })?;
+            let fwd_bwd = median_seconds(iters, || {
+                let y = net(&x, ours)?;
+                std::hint::black_box(y.sqr()?.mean_all()?.backward()?);
+                Ok(())
+            })?;
+            rows.push(serde_json::json!({
+                "kernels": name, "resolution": res, "fwd_s": fwd, "fwd_bwd_s": fwd_bwd,
+                "threads": rayon::current_num_threads(),
+            }));
+        }
+    }
+    if a.json {
+        println!("{}", serde_json::to_string_pretty(&rows)?);
+    } else {
+        println!("conv net 3→32→64→128→256 (k3 s2 p1, ReLU), batch 32, loss mean(y²)");
+        println!("{:<11} {:>5} {:>10} {:>14}", "kernels", "px", "fwd s", "fwd+bwd s");
+        for r in &rows {
+            println!(
+                "{:<11} {:>5} {:>10.4} {:>14.4}",
+                r["kernels"].as_str().unwrap_or("?"),
+                r["resolution"].as_u64().unwrap_or(0),
+                r["fwd_s"].as_f64().unwrap_or(0.0),
+                r["fwd_bwd_s"].as_f64().unwrap_or(0.0)
+            );
+        }
+    }
+    Ok(())
+}
+
+/// A reproducible tensor uniform in [−bound, bound).
+fn seeded_uniform(dims: &[usize], bound: f64, seed: u64) -> Result<candle_core::Tensor> {
+    use rand::{Rng, SeedableRng};
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
+    let n = dims.iter().product();
+    let b = bound as f32;
+    let v: Vec<f32> = (0..n).map(|_| rng.random_range(-b..b)).collect();
+    Ok(candle_core::Tensor::from_vec(v, dims, &candle_core::Device::Cpu)?)
 }
 
 pub fn bench(a: BenchArgs) -> Result<()> {
@@ -45,6 +142,7 @@ pub fn bench(a: BenchArgs) -> Result<()> {
         BenchWhat::Render => bench_render(&a),
         BenchWhat::Denoiser => bench_denoiser(&a),
         BenchWhat::Kitchen => crate::kitchen::bench(&a),
+        BenchWhat::Conv => bench_conv(&a),
     }
 }
 
@@ -171,8 +269,13 @@ fn bench_denoiser(a: &BenchArgs) -> Result<()> {
             other => bail!("unknown denoiser config '{other}': expected paper or cpu"),
         };
         let varmap = candle_nn::VarMap::new();
-        let net = ec_transformer::Denoiser::new(
+        let kernels = match a.kernels {
+            KernelChoice::Fused => ec_transformer::Kernels::Fused,
+            KernelChoice::Reference => ec_transformer::Kernels::Reference,
+        };
+        let net = ec_transformer::Denoiser::with_kernels(
             &cfg,
+            kernels,
             ec_transformer::seeded_var_builder(&varmap, 0, DType::F32, &dev),
         )?;
         let diffusion = ec_diffusion::Diffusion::new(
@@ -203,7 +306,7 @@ fn bench_denoiser(a: &BenchArgs) -> Result<()> {
         rows.push(serde_json::json!({
             "config": name, "params": ec_transformer::num_parameters(&varmap),
             "train_step_s": train_s, "sample_b1_s": sample[0], "sample_b96_s": sample[1],
-            "threads": rayon::current_num_threads(),
+            "threads": rayon::current_num_threads(), "kernels": format!("{:?}", a.kernels),
         }));
     }
     if a.json {

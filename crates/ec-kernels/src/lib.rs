@@ -11,6 +11,7 @@
 //! callers fall back to the reference ops otherwise, e.g. for f64 checks or a GPU device).
 
 mod attention;
+mod conv;
 mod cpu;
 mod linear;
 mod math;
@@ -21,6 +22,7 @@ mod sgemm;
 mod test_util;
 
 pub use attention::{attention, attention_reference};
+pub use conv::{conv2d, conv2d_reference};
 pub use linear::{linear, linear_reference};
 pub use norm::{ln_modulate, ln_modulate_reference};
 pub use pointwise::{bias_gelu, bias_gelu_reference, gated_residual, gated_residual_reference};
