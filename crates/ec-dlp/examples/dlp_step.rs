@@ -1,5 +1,5 @@
 //! Times a training step (forward + backward) and deterministic encoding at a preset:
-//! `cargo run --release -p ec-dlp --example dlp_step -- cpu [batch]`.
+//! `RAYON_NUM_THREADS=2 CANDLE_NUM_THREADS=1 cargo run -p ec-dlp --example dlp_step -- cpu [batch] [iters]`.
 
 use candle_core::{DType, Device, Tensor};
 use candle_nn::VarMap;
@@ -14,6 +14,8 @@ fn main() -> candle_core::Result<()> {
     if let Some(b) = args.get(2) {
         cfg.batch = b.parse().map_err(candle_core::Error::wrap)?;
     }
+    let iters: usize =
+        args.get(3).map_or(Ok(4), |s| s.parse()).map_err(candle_core::Error::wrap)?;
     let dev = Device::Cpu;
     let vm = VarMap::new();
     let model = Dlp::new(&cfg, seeded_var_builder(&vm, 0, DType::F32, &dev))?;
@@ -23,7 +25,7 @@ fn main() -> candle_core::Result<()> {
     let x = Tensor::rand(0f32, 1.0, (cfg.batch, 3, r, r), &dev)?;
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(0);
     for phase in [Phase { warmup: true, noisy: true }, Phase::NORMAL] {
-        for it in 0..4 {
+        for it in 0..iters {
             let t0 = Instant::now();
             let o = model.forward(&x, phase, Some(&mut rng))?;
             let l = elbo(&cfg, &x, &o, phase)?;
@@ -31,7 +33,7 @@ fn main() -> candle_core::Result<()> {
             let g = l.total.backward()?;
             let t2 = Instant::now();
             drop(g);
-            if it > 0 {
+            if it > 0 || iters == 1 {
                 println!(
                     "{phase:?} batch {}: fwd {:.0} ms, bwd {:.0} ms, step {:.0} ms",
                     cfg.batch,

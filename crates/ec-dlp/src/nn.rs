@@ -88,6 +88,8 @@ impl CustomOp2 for ConvGrad {
         g: &Tensor,
     ) -> Result<(Option<Tensor>, Option<Tensor>)> {
         let s = self.stride;
+        // Detached: the gradients must not carry (and keep alive) the forward graph.
+        let (x, w, g) = (&x.detach(), &w.detach(), &g.detach());
         let (_, _, hp, wp) = x.dims4()?;
         let (_, _, k, kw) = w.dims4()?;
         let (_, _, ho, wo) = g.dims4()?;

@@ -225,6 +225,9 @@ impl Trainer {
         let bc2 = 1.0 - b2.powi(self.adam_t as i32);
         for (k, var) in self.vars.iter().enumerate() {
             let Some(g) = grads.get(var.as_tensor()) else { continue };
+            // Gradients computed by ops on tracked tensors carry their op graph: without the
+            // detach the Adam moments would keep every step's graph alive (an OOM kill at 16 GB).
+            let g = &g.detach();
             let m = ((&self.m[k] * b1)? + (g * (1.0 - b1))?)?;
             let v = ((&self.v[k] * b2)? + (g.sqr()? * (1.0 - b2))?)?;
             let update = ((&m / bc1)? / ((&v / bc2)?.sqrt()? + eps)?)?;
