@@ -21,7 +21,7 @@ pub enum BenchWhat {
     Kitchen,
     /// The 4-layer conv net of `shared/bench/torch_cnn_ref.py` (3→32→64→128→256, k3 s2 p1,
     /// ReLU, loss mean(y²), batch 32) at 64 and 128 px: forward and forward + backward, with
-    /// our kernels and with candle's conv2d.
+    /// our kernels or (`--kernels reference`) candle's conv2d.
     Conv,
 }
 
@@ -41,7 +41,7 @@ pub struct BenchArgs {
     /// `bench denoiser`: which configurations (paper, cpu).
     #[arg(long, value_delimiter = ',', default_value = "cpu")]
     pub configs: Vec<String>,
-    /// `bench denoiser`: the fused kernels (default) or candle's composed ops.
+    /// `bench denoiser` and `bench conv`: our fused kernels (default) or candle's ops.
     #[arg(long, value_enum, default_value = "fused")]
     pub kernels: KernelChoice,
 }
@@ -92,7 +92,11 @@ fn bench_conv(a: &BenchArgs) -> Result<()> {
     let mut rows = Vec::new();
     for res in [64usize, 128] {
         let x = seeded_uniform(&[32, 3, res, res], 1.0, 99)?;
-        for (name, ours) in [("ec-kernels", true), ("candle", false)] {
+        let ours = a.kernels == KernelChoice::Fused;
+        for (name, ours) in [("ec-kernels", ours), ("candle", ours)]
+            .into_iter()
+            .filter(|(n, o)| (*n == "ec-kernels") == *o)
+        {
             let fwd = median_seconds(iters, || {
                 std::hint::black_box(net(&x, ours)?.to_dtype(DType::F32)?);
                 Ok(())

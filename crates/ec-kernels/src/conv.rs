@@ -113,6 +113,14 @@ impl Geom {
         (o * self.s + i).checked_sub(self.p).filter(|&v| v < len)
     }
 
+    /// Output positions `lo..hi` along one axis whose input coordinate `o·s + i − p` lies in
+    /// `0..len`.
+    fn valid(&self, i: usize, len: usize, out: usize) -> (usize, usize) {
+        let lo = self.p.saturating_sub(i).div_ceil(self.s);
+        let hi = if len + self.p > i { ((len + self.p - i - 1) / self.s + 1).min(out) } else { 0 };
+        (lo.min(hi), hi)
+    }
+
     /// Unfolds one sample `[C, H, W]` into `cols [C·k·k, Ho·Wo]`.
     fn im2col(&self, x: &[f32], cols: &mut [f32]) {
         let (k, hw) = (self.k, self.hw_out());
@@ -127,8 +135,18 @@ impl Geom {
                             continue;
                         };
                         let src = &x[(c * self.h + y) * self.w..][..self.w];
-                        for (ox, d) in dst.iter_mut().enumerate() {
-                            *d = self.src(ox, j, self.w).map_or(0.0, |xx| src[xx]);
+                        let (lo, hi) = self.valid(j, self.w, self.wo);
+                        dst[..lo].fill(0.0);
+                        dst[hi..].fill(0.0);
+                        let base = lo * self.s + j - self.p;
+                        if self.s == 1 {
+                            dst[lo..hi].copy_from_slice(&src[base..base + hi - lo]);
+                        } else {
+                            for (d, v) in
+                                dst[lo..hi].iter_mut().zip(src[base..].iter().step_by(self.s))
+                            {
+                                *d = *v;
+                            }
                         }
                     }
                 }
@@ -147,10 +165,11 @@ impl Geom {
                     for oy in 0..self.ho {
                         let Some(y) = self.src(oy, i, self.h) else { continue };
                         let dst = &mut x[(c * self.h + y) * self.w..][..self.w];
-                        for (ox, v) in row[oy * self.wo..(oy + 1) * self.wo].iter().enumerate() {
-                            if let Some(xx) = self.src(ox, j, self.w) {
-                                dst[xx] += v;
-                            }
+                        let (lo, hi) = self.valid(j, self.w, self.wo);
+                        let base = lo * self.s + j - self.p;
+                        let src = &row[oy * self.wo + lo..oy * self.wo + hi];
+                        for (d, v) in dst[base..].iter_mut().step_by(self.s).zip(src) {
+                            *d += v;
                         }
                     }
                 }

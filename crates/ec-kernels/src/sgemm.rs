@@ -141,6 +141,17 @@ fn pack_a(a: View, i0: usize, mc: usize, k0: usize, kc: usize, out: &mut Vec<f32
     for (p, panel) in out.chunks_exact_mut(kc * MR).enumerate() {
         let r0 = i0 + p * MR;
         let h = MR.min(i0 + mc - r0);
+        if a.rs == 1 {
+            // A stored transposed: the panel's rows are contiguous for every depth.
+            for kk in 0..kc {
+                // SAFETY: (r0 + r, k0 + kk) lies inside A's m × k for r < h.
+                unsafe {
+                    let src = a.ptr.add(r0 + (k0 + kk) * a.cs);
+                    std::ptr::copy_nonoverlapping(src, panel.as_mut_ptr().add(kk * MR), h);
+                }
+            }
+            continue;
+        }
         for r in 0..h {
             // SAFETY: (r0 + r, k0 + kk) lies inside A's m × k.
             unsafe {
