@@ -307,7 +307,7 @@ pub fn encode(a: EncodeArgs) -> Result<()> {
         let wrap = ec_data::dataset::DatasetError::external;
         let len = src.episode_len(ep);
         let px = src.read_u8("images", ep, 0..len)?;
-        let goal = src.read_u8("goal_images", ep, 0..1)?;
+        let goal = src.read_episode_u8("goal_images", ep)?;
         let p = encode_images(&model, &px, res, a.batch, &dev).map_err(|e| wrap(e.to_string()))?;
         let g =
             encode_images(&model, &goal, res, a.batch, &dev).map_err(|e| wrap(e.to_string()))?;
