@@ -56,6 +56,10 @@ pub struct TrainArgs {
     /// Adam learning rate (the original's 8e-5 by default).
     #[arg(long)]
     pub lr: Option<f64>,
+    /// Train on windows starting at most this many steps after an episode's last non-idle
+    /// action (the scripted experts idle once done; default: every window, as the original).
+    #[arg(long)]
+    pub idle_tail: Option<usize>,
 }
 
 /// `loss.png` from `log.jsonl`: the weighted loss and the first-action loss, log scale.
@@ -84,7 +88,15 @@ pub fn train(a: TrainArgs) -> Result<()> {
         .with_context(|| format!("opening {}", a.data.display()))?;
     let fields = WindowFields::ground_truth();
     let horizon = 5;
-    let data = Windows::load(&ds, &fields, horizon)
+    let mut train_cfg = TrainConfig::paper();
+    if let Some(lr) = a.lr {
+        if !(lr > 0.0 && lr.is_finite()) {
+            bail!("--lr must be a positive number, got {lr}");
+        }
+        train_cfg.lr = lr;
+    }
+    train_cfg.idle_tail = a.idle_tail;
+    let data = Windows::load_with_idle_tail(&ds, &fields, horizon, train_cfg.idle_tail)
         .with_context(|| format!("windows of {}", a.data.display()))?;
     let states = ds.field_spec("states").context("no 'states' field")?.shape.clone();
     let [k, f] = states[..] else { bail!("'states' has shape {states:?}, expected [K, F]") };
@@ -97,13 +109,6 @@ pub fn train(a: TrainArgs) -> Result<()> {
     net_cfg.horizon = horizon;
     let diffusion_cfg = DiffusionConfig::paper(horizon, ad, k * f);
     let diffusion = Diffusion::new(diffusion_cfg.clone(), &dev)?;
-    let mut train_cfg = TrainConfig::paper();
-    if let Some(lr) = a.lr {
-        if !(lr > 0.0 && lr.is_finite()) {
-            bail!("--lr must be a positive number, got {lr}");
-        }
-        train_cfg.lr = lr;
-    }
     let varmap = VarMap::new();
     let net =
         Denoiser::new(&net_cfg, seeded_var_builder(&varmap, train_cfg.seed, DType::F32, &dev))?;
@@ -306,6 +311,7 @@ mod tests {
             checkpoint_every: 2,
             log_every: 1,
             lr: None,
+            idle_tail: None,
         }
     }
 

@@ -29,6 +29,11 @@ pub struct TrainConfig {
     /// Before this step the EMA is a copy of the model.
     pub ema_start: usize,
     pub seed: u64,
+    /// Windows start at most this many steps after an episode's last non-idle action
+    /// ([`crate::windows::Windows::load_with_idle_tail`]); `None` keeps every start, as the
+    /// original.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub idle_tail: Option<usize>,
 }
 
 impl TrainConfig {
@@ -42,6 +47,7 @@ impl TrainConfig {
             ema_every: 10,
             ema_start: 2000,
             seed: 42,
+            idle_tail: None,
         }
     }
 }
@@ -328,6 +334,7 @@ mod tests {
             ema_every: 2,
             ema_start: 4,
             seed: 5,
+            idle_tail: None,
         }
     }
 

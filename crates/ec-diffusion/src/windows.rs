@@ -15,6 +15,11 @@ use crate::normalizer::{LimitsNormalizer, NormalizerError};
 use ec_data::dataset::{Dataset, DatasetError};
 use serde::{Deserialize, Serialize};
 
+/// An action whose every component is at most this in magnitude counts as idle
+/// ([`Windows::load_with_idle_tail`]); the experts' idle steps carry ~1e-7 residues of their
+/// height hold, and 1e-3 is an eighth of a millimetre per step in the push environments.
+pub const IDLE_ACTION: f32 = 1e-3;
+
 /// Which dataset fields feed the windows.
 #[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
 pub struct WindowFields {
@@ -64,6 +69,21 @@ pub struct Windows {
 impl Windows {
     /// Loads the fields, fits the normalisers (valid steps and goals only) and indexes windows.
     pub fn load(ds: &Dataset, fields: &WindowFields, horizon: usize) -> Result<Self, WindowError> {
+        Self::load_with_idle_tail(ds, fields, horizon, None)
+    }
+
+    /// [`Windows::load`], with windows starting at most `idle_tail` steps after an episode's last
+    /// non-idle action (`None`: every start). The scripted experts stop dead once the task is
+    /// done, so most steps of a demonstration can be the zero action; this keeps a few of them
+    /// (the policy must learn to stop); idle means every component ≤ [`IDLE_ACTION`] without letting them outweigh the pushing. The data of
+    /// the idle steps still fill the windows that reach into them, and the normalisers are fit
+    /// on every valid step as before.
+    pub fn load_with_idle_tail(
+        ds: &Dataset,
+        fields: &WindowFields,
+        horizon: usize,
+        idle_tail: Option<usize>,
+    ) -> Result<Self, WindowError> {
         if horizon < 2 {
             return Err(WindowError::Invalid(format!("horizon must be ≥ 2, got {horizon}")));
         }
@@ -123,11 +143,22 @@ impl Windows {
         let mut episodes = Vec::with_capacity(raw.len());
         let mut index = Vec::new();
         for (k, (mut x, mut g, mut a)) in raw.into_iter().enumerate() {
+            // Steps up to the last non-idle raw action (before normalising: 0 maps elsewhere).
+            let active = (0..a.len() / action_dim)
+                .rev()
+                .find(|&t| {
+                    a[t * action_dim..(t + 1) * action_dim].iter().any(|v| v.abs() > IDLE_ACTION)
+                })
+                .map_or(0, |t| t + 1);
             entity_norm.normalize(&mut x);
             entity_norm.normalize(&mut g);
             action_norm.normalize(&mut a);
             let len = x.len() / entity_dim;
-            index.extend((0..len - 1).map(|s| (k, s)));
+            let starts = match idle_tail {
+                None => len - 1,
+                Some(tail) => (active + tail).clamp(1, len - 1),
+            };
+            index.extend((0..starts).map(|s| (k, s)));
             episodes.push((x, g, a));
         }
         Ok(Self {
@@ -187,6 +218,16 @@ pub(crate) mod test_util {
     /// Episode k of length `len`: entity value at step t = 10k + t (2 entities × 1 feature:
     /// [v, −v]), goal [100, −100], action [t].
     pub(crate) fn dataset(dir: &std::path::Path, lens: &[usize], success: &[bool]) -> Dataset {
+        dataset_with_actions(dir, lens, success, |t| t as f32)
+    }
+
+    /// [`dataset`] with action `action(t)` at step t.
+    pub(crate) fn dataset_with_actions(
+        dir: &std::path::Path,
+        lens: &[usize],
+        success: &[bool],
+        action: impl Fn(usize) -> f32,
+    ) -> Dataset {
         let spec = DatasetSpec {
             env: serde_json::Value::Null,
             policy: "test".into(),
@@ -204,7 +245,7 @@ pub(crate) mod test_util {
         for (k, (&len, &ok)) in lens.iter().zip(success).enumerate() {
             let x: Vec<f32> =
                 (0..len).flat_map(|t| [(10 * k + t) as f32, -((10 * k + t) as f32)]).collect();
-            let a: Vec<f32> = (0..len).map(|t| t as f32).collect();
+            let a: Vec<f32> = (0..len).map(&action).collect();
             w.push(
                 EpisodeRecord::new(k as u64, len, ok)
                     .with("states", x)
@@ -260,6 +301,29 @@ mod tests {
         assert!((rows[4].1 - 12.0).abs() < 1e-3, "{rows:?}");
         // Everything is normalised to [−1, 1].
         assert!(out.iter().all(|v| (-1.0 - 1e-6..=1.0 + 1e-6).contains(v)));
+    }
+
+    #[test]
+    fn the_idle_tail_limits_window_starts_after_the_last_action() {
+        let tmp = tempfile::tempdir().expect("tmp");
+        // Actions 1 for t < 3, then idle (a residue below IDLE_ACTION): the last active step is 2.
+        let ds = super::test_util::dataset_with_actions(tmp.path(), &[10, 10], &[true, true], |t| {
+            if t < 3 { 1.0 } else { 1e-7 }
+        });
+        let f = WindowFields::ground_truth();
+        assert_eq!(Windows::load(&ds, &f, 5).expect("all").len(), 2 * 9);
+        // Starts 0..=2 are active, plus 2 idle starts: 5 per episode.
+        let w = Windows::load_with_idle_tail(&ds, &f, 5, Some(2)).expect("trimmed");
+        assert_eq!(w.len(), 2 * 5);
+        // The last kept window (start 4) still reaches into the idle steps' data.
+        let mut out = Vec::new();
+        w.window(4, &mut out);
+        let mut x = out[3 * 3 + 1..3 * 3 + 3].to_vec();
+        w.entity_norm.unnormalize(&mut x);
+        assert!((x[0] - 7.0).abs() < 1e-3, "row 3 holds x7, got {x:?}");
+        // A tail longer than the episode keeps every start; zero keeps just the active ones.
+        assert_eq!(Windows::load_with_idle_tail(&ds, &f, 5, Some(50)).expect("w").len(), 18);
+        assert_eq!(Windows::load_with_idle_tail(&ds, &f, 5, Some(0)).expect("w").len(), 6);
     }
 
     #[test]
