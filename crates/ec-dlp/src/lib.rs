@@ -10,10 +10,12 @@
 //! - [`model`]: prior, encoders, decoders, compositing; deterministic encoding.
 //! - [`loss`]: the ELBO with its warm-up and noisy phases.
 //! - [`data`]: images from episode datasets, split by episode.
+//! - [`decode`]: particle vectors back to images (imagination strips).
 //! - [`train`]: Adam, StepLR, exact-resume checkpoints, model files.
 
 pub mod config;
 pub mod data;
+pub mod decode;
 pub mod loss;
 pub mod model;
 pub mod nn;
