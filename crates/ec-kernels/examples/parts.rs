@@ -32,6 +32,16 @@ fn time<F: FnMut() -> Result<()>>(what: &str, flops: f64, mut f: F) -> Result<()
 
 fn main() -> Result<()> {
     let args: Vec<usize> = std::env::args().skip(1).map(|a| a.parse().expect("number")).collect();
+    if args.len() == 1 {
+        // Square SGEMM of side n: the kernel's throughput alone.
+        let n = args[0];
+        let a = Tensor::randn(0f32, 1., (n, n), &Device::Cpu)?;
+        let b = Tensor::randn(0f32, 1., (n, n), &Device::Cpu)?;
+        let fl = 2.0 * (n as f64).powi(3);
+        time("ec_kernels::linear n³", fl, || ec_kernels::linear(&a, &b, None).map(|_| ()))?;
+        time("candle matmul n³", fl, || a.matmul(&b.t()?).map(|_| ()))?;
+        return Ok(());
+    }
     let [b, t, d, heads] = args[..] else { panic!("B T D HEADS") };
     let dev = Device::Cpu;
     let rows = b * t;

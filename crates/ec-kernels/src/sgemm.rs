@@ -4,7 +4,8 @@
 //! threading overheads dominate at the sizes of our models (a few hundred to a few thousand
 //! rows, K = 128–1024). This is the classic blocked algorithm (Goto/BLIS): B packed into
 //! 32-column panels per K block, A into 12-row panels, a 12 × 32 register tile (24 zmm
-//! accumulators) per micro-kernel call, parallel over blocks of rows. Without AVX-512 it falls
+//! accumulators) per micro-kernel call, parallel over blocks of rows. A stored
+//! transposed is read in place. Without AVX-512 it falls
 //! back to the `gemm` crate.
 
 use rayon::prelude::*;
@@ -207,19 +208,33 @@ mod avx512 {
             let run = |blk: usize, apack: &mut Vec<f32>| {
                 let i0 = blk * mcb;
                 let mc = mcb.min(m - i0);
-                pack_a(a, i0, mc, k0, kc, apack);
-                for (pi, ap) in apack.chunks_exact(kc * MR).enumerate() {
+                // A stored transposed (12 contiguous values per depth) is read in place, but for
+                // a last, partial panel, packed zero-padded so that the kernel never reads past
+                // A. Row-major A is packed: 12 rows a power-of-two stride apart alias in L1.
+                let full = if a.rs == 1 { mc / MR } else { 0 };
+                if full * MR < mc {
+                    pack_a(a, i0 + full * MR, mc - full * MR, k0, kc, apack);
+                }
+                for pi in 0..mc.div_ceil(MR) {
                     let r0 = i0 + pi * MR;
                     let h = MR.min(m - r0);
+                    let (ap, a_rs, a_cs) = if pi < full {
+                        // SAFETY: (r0, k0) lies inside A.
+                        (unsafe { a.ptr.add(r0 * a.rs + k0 * a.cs) }, a.rs, a.cs)
+                    } else {
+                        // SAFETY: the packed panels of rows from i0 + full·MR, kc·MR each.
+                        (unsafe { apack.as_ptr().add((pi - full) * kc * MR) }, 1, MR)
+                    };
                     for (pj, bpn) in bp.chunks_exact(kc * NR).enumerate() {
                         let j0 = pj * NR;
                         let w = NR.min(n - j0);
-                        // SAFETY: the tile (r0.., j0..) of h × w lies inside C; AVX-512 was
-                        // detected by the caller.
+                        // SAFETY: the tile (r0.., j0..) of h × w lies inside C, the A panel
+                        // has MR rows of kc values at (a_rs, a_cs); AVX-512 was detected by the
+                        // caller.
                         unsafe {
                             kernel(
                                 kc,
-                                ap.as_ptr(),
+                                Panel { ptr: ap, rs: a_rs, cs: a_cs },
                                 bpn.as_ptr(),
                                 c.at(r0 * ldc + j0),
                                 ldc,
@@ -240,12 +255,20 @@ mod avx512 {
         }
     }
 
-    /// One `h × w` (≤ 12 × 32) tile of C from a packed A panel and a packed B panel.
+    /// MR rows of A: element (r, k) at `ptr + r·rs + k·cs`.
+    #[derive(Clone, Copy)]
+    struct Panel {
+        ptr: *const f32,
+        rs: usize,
+        cs: usize,
+    }
+
+    /// One `h × w` (≤ 12 × 32) tile of C from an A panel and a packed B panel.
     #[target_feature(enable = "avx512f")]
     #[allow(clippy::too_many_arguments)]
     unsafe fn kernel(
         kc: usize,
-        a: *const f32,
+        a: Panel,
         b: *const f32,
         c: *mut f32,
         ldc: usize,
@@ -263,9 +286,9 @@ mod avx512 {
                     for kk in 0..kc {
                         let b0 = _mm512_loadu_ps(b.add(kk * NR));
                         let b1 = _mm512_loadu_ps(b.add(kk * NR + 16));
-                        let ak = a.add(kk * MR);
+                        let ak = a.ptr.add(kk * a.cs);
                         $(
-                            let av = _mm512_set1_ps(*ak.add($r));
+                            let av = _mm512_set1_ps(*ak.add($r * a.rs));
                             $c0 = _mm512_fmadd_ps(av, b0, $c0);
                             $c1 = _mm512_fmadd_ps(av, b1, $c1);
                         )*
