@@ -77,3 +77,17 @@ impl View {
         Self { ptr, rs: 1, cs: rs }
     }
 }
+
+/// A vector of `n` values that `fill` initialises through the raw pointer it is given, without
+/// zeroing it first (zeroing outputs was a tenth of a training step).
+///
+/// # Safety
+/// `fill` must write every one of the `n` elements (e.g. an [`crate::sgemm::sgemm`] call with
+/// `accumulate == false` over the whole buffer) and must not read any before writing it.
+pub(crate) unsafe fn written_by(n: usize, fill: impl FnOnce(*mut f32)) -> Vec<f32> {
+    let mut v = Vec::with_capacity(n);
+    fill(v.as_mut_ptr());
+    // SAFETY: the caller's contract: all n elements are initialised.
+    unsafe { v.set_len(n) };
+    v
+}

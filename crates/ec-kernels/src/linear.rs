@@ -8,7 +8,7 @@
 use candle_core::{CpuStorage, CustomOp2, CustomOp3, Error, Layout, Result, Shape, Tensor};
 use rayon::prelude::*;
 
-use crate::cpu::{View, f32_slice, with_f32};
+use crate::cpu::{View, f32_slice, with_f32, written_by};
 use crate::sgemm::sgemm;
 
 /// `x·Wᵀ (+ b)` over the last axis.
@@ -68,20 +68,22 @@ fn out_shape(x: &Shape, o: usize) -> Shape {
 }
 
 fn forward(x: &[f32], w: &[f32], b: Option<&[f32]>, (r, i, o): (usize, usize, usize)) -> Vec<f32> {
-    let mut y = vec![0f32; r * o];
-    // SAFETY: x is r × i, w is o × i (so wᵀ is i × o), y is r × o.
-    unsafe {
-        sgemm(
-            r,
-            o,
-            i,
-            View::rows(x.as_ptr(), i),
-            View::transposed(w.as_ptr(), i),
-            y.as_mut_ptr(),
-            o,
-            false,
-            true,
-        )
+    // SAFETY: x is r × i, w is o × i (so wᵀ is i × o), y is r × o and written whole by the
+    // non-accumulating product.
+    let mut y = unsafe {
+        written_by(r * o, |y| {
+            sgemm(
+                r,
+                o,
+                i,
+                View::rows(x.as_ptr(), i),
+                View::transposed(w.as_ptr(), i),
+                y,
+                o,
+                false,
+                true,
+            )
+        })
     };
     if let Some(b) = b {
         y.par_chunks_mut(o * 64).for_each(|rows| {
@@ -101,20 +103,21 @@ fn backward(
     (r, i, o): (usize, usize, usize),
     with_bias: bool,
 ) -> (Vec<f32>, Vec<f32>, Option<Vec<f32>>) {
-    let mut dx = vec![0f32; r * i];
-    // SAFETY: dy is r × o, w is o × i, dx is r × i.
-    unsafe {
-        sgemm(
-            r,
-            i,
-            o,
-            View::rows(dy.as_ptr(), o),
-            View::rows(w.as_ptr(), i),
-            dx.as_mut_ptr(),
-            i,
-            false,
-            true,
-        )
+    // SAFETY: dy is r × o, w is o × i, dx is r × i and written whole.
+    let dx = unsafe {
+        written_by(r * i, |dx| {
+            sgemm(
+                r,
+                i,
+                o,
+                View::rows(dy.as_ptr(), o),
+                View::rows(w.as_ptr(), i),
+                dx,
+                i,
+                false,
+                true,
+            )
+        })
     };
     // dW = dyᵀ·x: W is small and the depth (rows) long, so every thread takes a slice of rows
     // and the partial products are summed.
@@ -122,20 +125,22 @@ fn backward(
     let chunk = r.div_ceil(threads).max(1);
     let partial = |lo: usize| -> (Vec<f32>, Option<Vec<f32>>) {
         let hi = r.min(lo + chunk);
-        let mut dw = vec![0f32; o * i];
-        // SAFETY: rows lo..hi of dy (o columns) and of x (i columns); dw is o × i.
-        unsafe {
-            sgemm(
-                o,
-                i,
-                hi - lo,
-                View::transposed(dy[lo * o..].as_ptr(), o),
-                View::rows(x[lo * i..].as_ptr(), i),
-                dw.as_mut_ptr(),
-                i,
-                false,
-                false,
-            )
+        // SAFETY: rows lo..hi of dy (o columns) and of x (i columns); dw is o × i and written
+        // whole.
+        let dw = unsafe {
+            written_by(o * i, |dw| {
+                sgemm(
+                    o,
+                    i,
+                    hi - lo,
+                    View::transposed(dy[lo * o..].as_ptr(), o),
+                    View::rows(x[lo * i..].as_ptr(), i),
+                    dw,
+                    i,
+                    false,
+                    false,
+                )
+            })
         };
         let db = with_bias.then(|| {
             let mut db = vec![0f32; o];
