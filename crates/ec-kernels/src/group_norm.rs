@@ -67,7 +67,10 @@ fn candle_nn_group_norm(
     let normed = xc.broadcast_div(&(var + eps)?.sqrt()?)?;
     let mut wd = vec![1; dims.len()];
     wd[1] = c;
-    normed.reshape(dims)?.broadcast_mul(&weight.reshape(wd.clone())?)?.broadcast_add(&bias.reshape(wd)?)
+    normed
+        .reshape(dims)?
+        .broadcast_mul(&weight.reshape(wd.clone())?)?
+        .broadcast_add(&bias.reshape(wd)?)
 }
 
 struct GroupNormOp {
@@ -158,13 +161,14 @@ fn forward(x: &[f32], gamma: &[f32], beta: &[f32], g: Geom, op: &GroupNormOp) ->
         let c0 = (k % op.groups) * g.cg;
         let (mean, rstd) = stats(xg, op.eps);
         for (ci, (yc, xc)) in yg.chunks_exact_mut(g.hw).zip(xg.chunks_exact(g.hw)).enumerate() {
-            // (x − mean)·rstd·γ + β = x·s + t
-            let s = rstd * gamma[c0 + ci];
-            let t = beta[c0 + ci] - mean * s;
+            // Computed exactly as the backward pass recomputes it (the ReLU masks agree).
+            let (gm, bt) = (gamma[c0 + ci], beta[c0 + ci]);
             if op.relu {
-                yc.iter_mut().zip(xc).for_each(|(y, &x)| *y = (x * s + t).max(0.0));
+                yc.iter_mut()
+                    .zip(xc)
+                    .for_each(|(y, &x)| *y = ((x - mean) * rstd * gm + bt).max(0.0));
             } else {
-                yc.iter_mut().zip(xc).for_each(|(y, &x)| *y = x * s + t);
+                yc.iter_mut().zip(xc).for_each(|(y, &x)| *y = (x - mean) * rstd * gm + bt);
             }
         }
     });
@@ -321,11 +325,26 @@ mod tests {
                         a,
                         e,
                         2e-5,
-                        &format!("{b}x{c}x{h}x{w}/{groups} relu {relu}: output {n} (y, dx, dγ, dβ)"),
+                        &format!(
+                            "{b}x{c}x{h}x{w}/{groups} relu {relu}: output {n} (y, dx, dγ, dβ)"
+                        ),
                     )?;
                 }
             }
         }
+        Ok(())
+    }
+
+    /// The reference is candle-nn's `GroupNorm` (+ `relu`), bit for bit.
+    #[test]
+    fn reference_is_candle_nn_group_norm() -> Result<()> {
+        use candle_core::Module;
+        let x = uniform(&[2, 6, 5, 5], 6)?;
+        let (gamma, beta) = (uniform(&[6], 7)?, uniform(&[6], 8)?);
+        let gn = candle_nn::GroupNorm::new(gamma.clone(), beta.clone(), 6, 3, 1e-4)?;
+        let want = gn.forward(&x)?.relu()?;
+        let got = group_norm_reference(&x, &gamma, &beta, 3, 1e-4, true)?;
+        assert_close(&got, &want, 0.0, "reference vs candle-nn")?;
         Ok(())
     }
 
@@ -337,7 +356,8 @@ mod tests {
         let zeros = ones.zeros_like()?;
         let y = group_norm(&x, &ones, &zeros, 2, 1e-5, false)?.reshape((2, 2, 72))?;
         let mean = y.mean_keepdim(2)?.abs()?.max_all()?.to_scalar::<f32>()?;
-        let var = y.sqr()?.mean_keepdim(2)?.affine(1.0, -1.0)?.abs()?.max_all()?.to_scalar::<f32>()?;
+        let var =
+            y.sqr()?.mean_keepdim(2)?.affine(1.0, -1.0)?.abs()?.max_all()?.to_scalar::<f32>()?;
         assert!(mean < 1e-5 && var < 1e-4, "mean {mean}, var − 1 {var}");
         Ok(())
     }

@@ -13,9 +13,11 @@
 mod attention;
 mod conv;
 mod cpu;
+mod group_norm;
 mod linear;
 mod math;
 mod norm;
+mod pad;
 mod pointwise;
 mod sgemm;
 #[cfg(test)]
@@ -23,8 +25,10 @@ mod test_util;
 
 pub use attention::{attention, attention_reference};
 pub use conv::{conv2d, conv2d_reference};
+pub use group_norm::{group_norm, group_norm_reference};
 pub use linear::{linear, linear_reference};
 pub use norm::{ln_modulate, ln_modulate_reference};
+pub use pad::{pad_replicate, pad_replicate_reference};
 pub use pointwise::{bias_gelu, bias_gelu_reference, gated_residual, gated_residual_reference};
 
 /// Whether the fused kernels can run on `t` (f32 on the CPU).
