@@ -24,7 +24,9 @@ impl EnvName {
             EnvName::PushCube => Ok(Task::PushCube),
             EnvName::PushT => Ok(Task::PushT),
             EnvName::Kitchen => {
-                bail!("--env kitchen is not a push environment: use collect, expert-eval or bench kitchen")
+                bail!(
+                    "--env kitchen is not a push environment: use collect, expert-eval or bench kitchen"
+                )
             }
         }
     }
