@@ -156,6 +156,18 @@ impl Trainer {
         let bc2 = 1.0 - b2.powi(self.adam.t as i32);
         for (k, v) in self.vars.iter().enumerate() {
             let Some(g) = grads[k].take() else { continue };
+            if ec_kernels::supported(v.as_tensor()) {
+                // In place, one pass each for m, v and the parameter; the same arithmetic.
+                let s = ec_kernels::AdamStep {
+                    lr: self.cfg.lr,
+                    beta1: b1,
+                    beta2: b2,
+                    eps,
+                    t: self.adam.t,
+                };
+                ec_kernels::adam_step(v.as_tensor(), &self.adam.m[k], &self.adam.v[k], &g, s)?;
+                continue;
+            }
             let m = ((&self.adam.m[k] * b1)? + (&g * (1.0 - b1))?)?;
             let vv = ((&self.adam.v[k] * b2)? + (g.sqr()? * (1.0 - b2))?)?;
             let update = ((&m / bc1)? / ((&vv / bc2)?.sqrt()? + eps)?)?;

@@ -10,6 +10,7 @@
 //! All kernels take f32 tensors on the CPU; [`supported`] says whether a tensor qualifies (the
 //! callers fall back to the reference ops otherwise, e.g. for f64 checks or a GPU device).
 
+mod adam;
 mod attention;
 mod conv;
 mod cpu;
@@ -23,6 +24,7 @@ mod sgemm;
 #[cfg(test)]
 mod test_util;
 
+pub use adam::{AdamStep, adam_step, adam_step_reference};
 pub use attention::{attention, attention_reference};
 pub use conv::{conv2d, conv2d_reference};
 pub use group_norm::{group_norm, group_norm_reference};
