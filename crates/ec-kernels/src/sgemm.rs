@@ -153,13 +153,17 @@ fn pack_a(a: View, i0: usize, mc: usize, k0: usize, kc: usize, out: &mut Vec<f32
             }
             continue;
         }
-        for r in 0..h {
-            // SAFETY: (r0 + r, k0 + kk) lies inside A's m × k.
-            unsafe {
-                let src = a.ptr.add((r0 + r) * a.rs + k0 * a.cs);
-                for kk in 0..kc {
-                    *panel.get_unchecked_mut(kk * MR + r) = *src.add(kk * a.cs);
-                }
+        // Depth-major: each depth's MR values are written contiguously, read from MR
+        // sequential row streams.
+        let mut rows = [std::ptr::null::<f32>(); MR];
+        for (r, row) in rows.iter_mut().enumerate().take(h) {
+            // SAFETY: (r0 + r, k0) lies inside A's m × k.
+            *row = unsafe { a.ptr.add((r0 + r) * a.rs + k0 * a.cs) };
+        }
+        for (kk, dst) in panel.chunks_exact_mut(MR).enumerate() {
+            for (d, row) in dst.iter_mut().zip(&rows).take(h) {
+                // SAFETY: (r0 + r, k0 + kk) lies inside A's m × k.
+                *d = unsafe { *row.add(kk * a.cs) };
             }
         }
     }
