@@ -8,6 +8,7 @@ mod bench;
 mod collect;
 mod dlp;
 mod kitchen;
+mod pixels;
 mod policy;
 mod reproduce;
 mod viz;

@@ -1,13 +1,14 @@
-//! `train` and `eval`: the EC-Diffuser policy on ground-truth entities (pixels come with the DLP
-//! issue).
+//! `train` and `eval`: the EC-Diffuser policy on ground-truth entities or on DLP particles
+//! (the pixel path: `pixels`).
 
 use anyhow::{Context, Result, bail};
 use candle_core::{DType, Device};
 use candle_nn::VarMap;
 use clap::{Args, ValueEnum};
+use ec_data::atomic::write_atomic;
 use ec_data::dataset::Dataset;
 use ec_data::env::BatchEnv;
-use ec_data::metrics::MetricsSummary;
+use ec_data::metrics::{EpisodeMetrics, MetricsSummary};
 use ec_data::seeds::SeedDomain;
 use ec_diffusion::policy::{Policy, PolicySpec, PolicySpecParts, Sampler};
 use ec_diffusion::train::{TRAINER_STATE, TrainConfig, Trainer};
@@ -15,6 +16,7 @@ use ec_diffusion::windows::{WindowFields, Windows};
 use ec_diffusion::{Diffusion, DiffusionConfig};
 use ec_transformer::{Denoiser, seeded_var_builder};
 use indicatif::{ProgressBar, ProgressStyle};
+use serde::{Deserialize, Serialize};
 use std::io::Write;
 use std::path::PathBuf;
 use std::time::Instant;
@@ -23,7 +25,7 @@ use std::time::Instant;
 pub enum Input {
     /// Ground-truth entities (the paper's "ground-truth state" variant).
     Gt,
-    /// DLP particles (needs ec-dlp).
+    /// DLP particles (the `particles` group `encode` adds; needs `--dlp`).
     Dlp,
 }
 
@@ -32,6 +34,8 @@ pub enum NetPreset {
     Cpu,
     Paper,
     PaperLarge,
+    /// Toy sizes (width 32, one layer) for tests and the smoke run: plumbing, not quality.
+    Tiny,
 }
 
 #[derive(Args, Debug)]
@@ -60,6 +64,13 @@ pub struct TrainArgs {
     /// action (the scripted experts idle once done; default: every window, as the original).
     #[arg(long)]
     pub idle_tail: Option<usize>,
+    /// DLP model directory that encoded the dataset's particles (`--input dlp`); recorded in
+    /// the policy (path and content hash) so evaluation uses the same model.
+    #[arg(long)]
+    pub dlp: Option<PathBuf>,
+    /// Training seed (initialisation and batches; the original's 42 by default).
+    #[arg(long)]
+    pub seed: Option<u64>,
 }
 
 /// `loss.png` from `log.jsonl`: the weighted loss and the first-action loss, log scale.
@@ -80,13 +91,17 @@ fn write_loss_plot(dir: &std::path::Path) -> Result<()> {
 }
 
 pub fn train(a: TrainArgs) -> Result<()> {
-    if let Input::Dlp = a.input {
-        bail!("--input dlp needs DLP particles (issue 'ec-dlp' is not built yet); use --input gt");
-    }
     let dev = Device::Cpu;
     let ds = Dataset::open_unverified(&a.data)
         .with_context(|| format!("opening {}", a.data.display()))?;
-    let fields = WindowFields::ground_truth();
+    // Ground truth: one view of K entities × F features. Particles: V views of M × 10.
+    let (fields, dlp_source) = match a.input {
+        Input::Gt => (WindowFields::ground_truth(), None),
+        Input::Dlp => {
+            let (f, s) = crate::pixels::dlp_training_inputs(&ds, a.dlp.as_deref())?;
+            (f, Some(s))
+        }
+    };
     let horizon = 5;
     let mut train_cfg = TrainConfig::paper();
     if let Some(lr) = a.lr {
@@ -96,23 +111,54 @@ pub fn train(a: TrainArgs) -> Result<()> {
         train_cfg.lr = lr;
     }
     train_cfg.idle_tail = a.idle_tail;
+    if let Some(seed) = a.seed {
+        train_cfg.seed = seed;
+    }
     let data = Windows::load_with_idle_tail(&ds, &fields, horizon, train_cfg.idle_tail)
         .with_context(|| format!("windows of {}", a.data.display()))?;
-    let states = ds.field_spec("states").context("no 'states' field")?.shape.clone();
-    let [k, f] = states[..] else { bail!("'states' has shape {states:?}, expected [K, F]") };
+    let (views, k, f) = match &dlp_source {
+        None => {
+            let states = ds.field_spec("states").context("no 'states' field")?.shape.clone();
+            let [k, f] = states[..] else {
+                bail!("'states' has shape {states:?}, expected [K, F]")
+            };
+            (1, k, f)
+        }
+        Some(s) => (s.particles[0], s.particles[1], s.particles[2]),
+    };
     let ad = data.action_dim;
     let mut net_cfg = match a.preset {
-        NetPreset::Cpu => ec_transformer::Config::cpu(ad, 1, k, f),
-        NetPreset::Paper => ec_transformer::Config::paper(ad, 1, k, f),
-        NetPreset::PaperLarge => ec_transformer::Config::paper_large(ad, 1, k, f),
+        NetPreset::Cpu => ec_transformer::Config::cpu(ad, views, k, f),
+        NetPreset::Paper => ec_transformer::Config::paper(ad, views, k, f),
+        NetPreset::PaperLarge => ec_transformer::Config::paper_large(ad, views, k, f),
+        NetPreset::Tiny => {
+            let mut c = ec_transformer::Config::cpu(ad, views, k, f);
+            (c.width, c.hidden, c.layers, c.heads) = (32, 32, 1, 2);
+            c
+        }
     };
     net_cfg.horizon = horizon;
-    let diffusion_cfg = DiffusionConfig::paper(horizon, ad, k * f);
+    let diffusion_cfg = DiffusionConfig::paper(horizon, ad, views * k * f);
     let diffusion = Diffusion::new(diffusion_cfg.clone(), &dev)?;
     let varmap = VarMap::new();
     let net =
         Denoiser::new(&net_cfg, seeded_var_builder(&varmap, train_cfg.seed, DType::F32, &dev))?;
     std::fs::create_dir_all(&a.out)?;
+    if let Some(s) = &dlp_source {
+        if let Some(old) = crate::pixels::DlpSource::load(&a.out)?
+            && old.hash != s.hash
+        {
+            bail!(
+                "{} holds a run on particles of the DLP {} (hash {}); --dlp {} has hash {}",
+                a.out.display(),
+                old.path,
+                old.hash,
+                s.path,
+                s.hash
+            );
+        }
+        s.save(&a.out)?;
+    }
     let mut trainer = if a.out.join(TRAINER_STATE).exists() {
         let t = Trainer::load(&a.out, &varmap, &dev)?;
         if t.cfg != train_cfg {
@@ -207,7 +253,7 @@ pub fn train(a: TrainArgs) -> Result<()> {
     Ok(())
 }
 
-#[derive(Args, Debug)]
+#[derive(Args, Debug, Clone)]
 pub struct EvalArgs {
     /// Policy directory (from `train`).
     #[arg(long)]
@@ -224,73 +270,258 @@ pub struct EvalArgs {
     /// Sample with DDIM over this many steps instead of the original's DDPM.
     #[arg(long)]
     pub ddim: Option<usize>,
+    /// Print the report as JSON (no progress bar).
     #[arg(long)]
     pub json: bool,
+    /// DLP model directory of a pixel policy, if it moved since training (its content must be
+    /// the model the policy was trained with).
+    #[arg(long)]
+    pub dlp: Option<PathBuf>,
+    /// Output directory for eval.json, GIFs and the imagination strip (default
+    /// POLICY/eval-<env>-<objects>-seed<seed>).
+    #[arg(long)]
+    pub out: Option<PathBuf>,
+    /// Episodes (the first ones) written as GIF rollouts.
+    #[arg(long, default_value_t = 2)]
+    pub gifs: usize,
 }
 
-pub fn eval(a: EvalArgs) -> Result<()> {
+/// What `eval` measured, written to `eval.json`. Paths are relative to the output directory.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct EvalReport {
+    pub format: String,
+    pub version: u32,
+    pub policy: String,
+    /// `gt` (ground-truth entities) or `dlp` (particles of rendered images).
+    pub input: String,
+    pub dlp: Option<crate::pixels::DlpSource>,
+    pub env: String,
+    pub objects: usize,
+    pub episodes: usize,
+    pub seed: u64,
+    pub sampler: Sampler,
+    pub seconds: f64,
+    pub summary: MetricsSummary,
+    pub per_episode: Vec<EpisodeMetrics>,
+    pub out: String,
+    pub gifs: Vec<String>,
+    pub imagination: Option<String>,
+}
+
+/// File names in an evaluation directory.
+pub const EVAL_JSON: &str = "eval.json";
+const IMAGINATION_PNG: &str = "imagination.png";
+/// Resolution of the GIFs of ground-truth policies (pixel policies show what they see).
+const GT_GIF_RES: usize = 96;
+
+/// The seed of the plan sampled at step `t` of the batch whose first episode seed is `s0`.
+fn plan_seed(s0: u64, t: usize) -> u64 {
+    s0 ^ (t as u64).wrapping_mul(0x9e37_79b9)
+}
+
+fn planar_views(px: &[u8], res: usize) -> Result<Vec<image::RgbImage>> {
+    Ok(ec_render::io::planar_batch_to_images(px, res as u32)?)
+}
+
+/// MPC evaluation (ec-diffuser-spec §4): at every step every environment's observation (its
+/// ground-truth entities, or for a pixel policy its rendered views encoded by the policy's DLP,
+/// in one batch) and the goal's go to the policy, whose first action is executed. Writes
+/// `eval.json`, GIFs of the first `gifs` episodes and, for a pixel policy, the imagination
+/// strip of the first episode's first plan; returns the report.
+pub fn eval_policy(a: &EvalArgs) -> Result<EvalReport> {
     let dev = Device::Cpu;
     let mut policy = Policy::load(&a.policy, &dev)?;
     if let Some(k) = a.ddim {
         policy.spec.sampler = Sampler::Ddim(k);
     }
     let cfg = a.env.config()?;
+    let out = a.out.clone().unwrap_or_else(|| {
+        a.policy.join(format!("eval-{}-{}-seed{}", cfg.task.name(), cfg.num_objects, a.seed))
+    });
+    std::fs::create_dir_all(&out).with_context(|| format!("creating {}", out.display()))?;
+    let src = crate::pixels::DlpSource::load(&a.policy)?;
+    let mut pixels = match &src {
+        Some(s) => Some(crate::pixels::PixelObserver::new(s, a.dlp.as_deref(), &a.policy)?),
+        None => None,
+    };
     let batch = a.batch.clamp(1, a.episodes.max(1));
     let mut envs = ec_sim_push::PushBatch::new(&cfg, batch)?;
     let [k, f] = envs.entity_shape();
-    if k * f != policy.spec.diffusion.entity_dim {
+    let (obs_dim, what) = match &pixels {
+        Some(p) => {
+            let [v, m, pf] = p.src.particles;
+            (p.entity_dim(), format!("{v} views × {m} particles × {pf}"))
+        }
+        None => (k * f, format!("{} × {}: {k}×{f}", cfg.task.name(), cfg.num_objects)),
+    };
+    if obs_dim != policy.spec.diffusion.entity_dim {
         bail!(
-            "the policy expects {} entity values, {} × {} gives {}×{} = {}",
-            policy.spec.diffusion.entity_dim,
-            cfg.task.name(),
-            cfg.num_objects,
-            k,
-            f,
-            k * f
+            "the policy in {} expects {} entity values, {what} gives {obs_dim}",
+            a.policy.display(),
+            policy.spec.diffusion.entity_dim
         );
     }
+    // GIFs of a ground-truth policy need a renderer of their own.
+    let mut gif_renderer = match (&pixels, a.gifs) {
+        (None, g) if g > 0 => Some(crate::pixels::renderer(
+            &ec_render::Camera::paper_views().into_iter().map(|c| c.name).collect::<Vec<_>>(),
+            GT_GIF_RES,
+        )?),
+        _ => None,
+    };
+    let planner = match &pixels {
+        Some(_) => Some(crate::pixels::Planner::load(&a.policy, &policy.spec)?),
+        None => None,
+    };
     let pb = ProgressBar::new(a.episodes as u64);
+    pb.set_style(
+        ProgressStyle::with_template("eval [{bar:30}] {pos}/{len} episodes ETA {eta} {msg}")
+            .unwrap_or_else(|_| ProgressStyle::default_bar())
+            .progress_chars("=> "),
+    );
     if a.json {
         pb.set_draw_target(indicatif::ProgressDrawTarget::hidden());
     }
     let mut metrics = Vec::new();
+    let mut gifs = Vec::new();
+    let mut imagination = None;
     let t0 = Instant::now();
     let seeds = ec_sim_push::rollout::seeds_for(SeedDomain::Eval, a.seed, a.episodes);
-    for chunk in seeds.chunks(batch) {
+    let h = policy.spec.diffusion.horizon;
+    for (ci, chunk) in seeds.chunks(batch).enumerate() {
         if chunk.len() != envs.num_envs() {
             envs = ec_sim_push::PushBatch::new(&cfg, chunk.len())?;
         }
         envs.reset(chunk)?;
-        let goals = envs.goal_entity_states();
+        let first = ci * batch;
+        let n_gif = a.gifs.saturating_sub(first).min(chunk.len());
+        let goal_scenes: Vec<_> = envs.envs().iter().map(|e| e.goal_scene()).collect();
+        let (goals, goal_px, res) = match pixels.as_mut() {
+            Some(p) => {
+                let px = p.render(&goal_scenes)?;
+                (p.encode(&px)?, px, p.resolution())
+            }
+            None => {
+                let px = match gif_renderer.as_mut() {
+                    Some(r) if n_gif > 0 => r.render(&goal_scenes[..n_gif])?,
+                    _ => Vec::new(),
+                };
+                (envs.goal_entity_states(), px, GT_GIF_RES)
+            }
+        };
+        let mut frames: Vec<Vec<image::RgbImage>> = vec![Vec::new(); n_gif];
+        // The first episode's first plan and the frames it covers, for the imagination strip.
+        let mut imagined: Option<(Vec<u8>, Vec<u8>)> = None; // (decoded [H, V, 3, R, R], goal)
+        let mut real: Vec<Vec<u8>> = Vec::new();
         for t in 0..cfg.episode_len {
-            let states = envs.entity_states();
-            let actions =
-                policy.act(&states, &goals, chunk[0] ^ (t as u64).wrapping_mul(0x9e37_79b9))?;
+            let scenes: Vec<_> = envs.envs().iter().map(|e| e.scene()).collect();
+            let (states, px) = match pixels.as_mut() {
+                Some(p) => {
+                    let px = p.render(&scenes)?;
+                    (p.encode(&px)?, px)
+                }
+                None => {
+                    let px = match gif_renderer.as_mut() {
+                        Some(r) if n_gif > 0 => r.render(&scenes[..n_gif])?,
+                        _ => Vec::new(),
+                    };
+                    (envs.entity_states(), px)
+                }
+            };
+            let seed = plan_seed(chunk[0], t);
+            let actions = match (&planner, &pixels) {
+                (Some(pl), Some(p)) if ci == 0 && t == 0 => {
+                    let (act, plan) = pl.plan(&states, &goals, seed)?;
+                    let e = p.entity_dim();
+                    let bpv = px.len() / chunk.len(); // bytes of one env's views
+                    let bg = p.backgrounds(&px[..bpv])?;
+                    let dec = p.decode_states(&plan[..h * e], &bg)?;
+                    imagined = Some((dec, goal_px[..bpv].to_vec()));
+                    act
+                }
+                _ => policy.act(&states, &goals, seed)?,
+            };
+            if !px.is_empty() && n_gif > 0 {
+                let bpv = px.len() / if pixels.is_some() { chunk.len() } else { n_gif };
+                for (i, fr) in frames.iter_mut().enumerate() {
+                    let views = planar_views(&px[i * bpv..(i + 1) * bpv], res)?;
+                    let goal = planar_views(&goal_px[i * bpv..(i + 1) * bpv], res)?;
+                    fr.push(ec_render::io::rollout_frame(&views, &goal, t, 2));
+                }
+                if ci == 0 && t < h && pixels.is_some() {
+                    real.push(px[..bpv].to_vec());
+                }
+            }
             envs.step(&actions)?;
+        }
+        for (i, fr) in frames.iter().enumerate() {
+            let name = format!("episode{}.gif", first + i);
+            ec_render::io::save_gif(&out.join(&name), fr, 150)?;
+            gifs.push(name);
+        }
+        if let (Some((dec, goal)), Some(p)) = (imagined, &pixels) {
+            let strip = crate::pixels::imagination_strip(
+                &real,
+                &goal,
+                &dec,
+                &p.src.views,
+                p.resolution(),
+                0,
+            )?;
+            ec_render::io::save_png(&out.join(IMAGINATION_PNG), &strip)?;
+            imagination = Some(IMAGINATION_PNG.to_string());
         }
         metrics.extend(envs.metrics());
         pb.set_position(metrics.len() as u64);
+        let ok = metrics.iter().filter(|m| m.success).count();
+        pb.set_message(format!("success {ok}/{}", metrics.len()));
     }
     pb.finish_and_clear();
-    let m = MetricsSummary::from_episodes(&metrics).context("no episodes")?;
-    let secs = t0.elapsed().as_secs_f64();
+    let summary = MetricsSummary::from_episodes(&metrics).context("no episodes")?;
+    let report = EvalReport {
+        format: "ec-eval".into(),
+        version: 1,
+        policy: a.policy.display().to_string(),
+        input: if src.is_some() { "dlp" } else { "gt" }.into(),
+        dlp: src,
+        env: cfg.task.name().into(),
+        objects: cfg.num_objects,
+        episodes: a.episodes,
+        seed: a.seed,
+        sampler: policy.spec.sampler,
+        seconds: t0.elapsed().as_secs_f64(),
+        summary,
+        per_episode: metrics,
+        out: out.display().to_string(),
+        gifs,
+        imagination,
+    };
+    let p = out.join(EVAL_JSON);
+    write_atomic(&p, &serde_json::to_vec_pretty(&report)?)
+        .with_context(|| format!("writing {}", p.display()))?;
+    Ok(report)
+}
+
+pub fn eval(a: EvalArgs) -> Result<()> {
+    let r = eval_policy(&a)?;
     if a.json {
-        println!(
-            "{}",
-            serde_json::to_string_pretty(
-                &serde_json::json!({"policy": a.policy.display().to_string(), "env": cfg.task.name(), "objects": cfg.num_objects, "episodes": a.episodes, "seed": a.seed, "seconds": secs, "summary": m})
-            )?
-        );
+        println!("{}", serde_json::to_string_pretty(&r)?);
     } else {
         println!(
-            "policy {} on {} × {} ({} episodes, {:.1} s):",
-            a.policy.display(),
-            cfg.task.name(),
-            cfg.num_objects,
-            a.episodes,
-            secs
+            "policy {} ({} input) on {} × {} ({} episodes, seed {}, {:.1} s):",
+            r.policy, r.input, r.env, r.objects, r.episodes, r.seed, r.seconds
         );
-        print!("{}", m.to_table());
+        print!("{}", r.summary.to_table());
+        println!(
+            "success: all objects within threshold at the final step; success_frac: fraction of \
+             objects within it; distances in metres (xy) and radians (yaw, the shorter way)"
+        );
+        println!(
+            "wrote {}/{EVAL_JSON} ({} GIFs{})",
+            r.out,
+            r.gifs.len(),
+            if r.imagination.is_some() { ", imagination.png" } else { "" }
+        );
     }
     Ok(())
 }
@@ -312,6 +543,8 @@ mod tests {
             log_every: 1,
             lr: None,
             idle_tail: None,
+            dlp: None,
+            seed: None,
         }
     }
 
@@ -363,12 +596,18 @@ mod tests {
             batch: 2,
             ddim: Some(2),
             json: true,
+            dlp: None,
+            out: Some(tmp.path().join("eval")),
+            gifs: 1,
         };
-        eval(args).expect("eval");
+        let r = eval_policy(&args).expect("eval");
+        assert_eq!((r.input.as_str(), r.per_episode.len()), ("gt", 2));
+        assert!(tmp.path().join("eval").join(EVAL_JSON).exists());
+        assert_eq!(r.gifs, ["episode0.gif"]);
+        assert!(tmp.path().join("eval/episode0.gif").exists());
         // A policy for 1 cube refuses a 2-cube environment with a clear error.
-        let mut bad = EvalArgs { policy: a, ..eval_args_for(2) };
-        bad.json = true;
-        let e = eval(bad).err().map(|e| e.to_string()).unwrap_or_default();
+        let bad = EvalArgs { policy: a, out: Some(tmp.path().join("bad")), ..eval_args_for(2) };
+        let e = eval_policy(&bad).err().map(|e| e.to_string()).unwrap_or_default();
         assert!(e.contains("entity values"), "{e}");
     }
 
@@ -387,6 +626,91 @@ mod tests {
             batch: 1,
             ddim: None,
             json: true,
+            dlp: None,
+            out: None,
+            gifs: 0,
         }
+    }
+
+    /// The pixel path end to end at toy sizes: images → DLP (a few steps) → particles → policy
+    /// (a few steps) → MPC from rendered, encoded observations, GIF and imagination strip; and
+    /// the refusals (no particles, another DLP).
+    #[test]
+    fn pixel_path_collect_dlp_encode_train_eval() {
+        ec_render::private_runtime_dir();
+        let tmp = tempfile::tempdir().expect("tmp");
+        let data = tmp.path().join("demos");
+        let mut cfg = PushEnvConfig::new(Task::PushCube, 1);
+        cfg.episode_len = 4;
+        let mut r =
+            crate::pixels::renderer(&["front".into(), "side".into()], 64).expect("renderer");
+        rollout::collect_dataset(
+            &cfg,
+            PolicyKind::Expert,
+            4,
+            0,
+            4,
+            &data,
+            Existing::Refuse,
+            Some(&mut r),
+            |_| {},
+        )
+        .expect("collect");
+        drop(r);
+        let dlp_dir = tmp.path().join("dlp");
+        crate::dlp::train_dlp(crate::dlp::TrainDlpArgs {
+            data: vec![data.clone()],
+            preset: "cpu".into(),
+            epochs: 1,
+            batch: Some(4),
+            max_minutes: None,
+            out: dlp_dir.clone(),
+            seed: 0,
+            checkpoint_every: 100,
+            log_every: 1,
+            val_images: 4,
+        })
+        .expect("train-dlp");
+        let model = dlp_dir.join("last");
+        // Training on a dataset without particles says what to run.
+        let mut args = train_args(&data, &tmp.path().join("p0"), 2);
+        args.input = Input::Dlp;
+        args.dlp = Some(model.clone());
+        let e = train(args).err().map(|e| e.to_string()).unwrap_or_default();
+        assert!(e.contains("cargo xtask encode"), "{e}");
+        crate::dlp::encode(crate::dlp::EncodeArgs {
+            dlp: model.clone(),
+            data: data.clone(),
+            out: data.clone(),
+            batch: 16,
+        })
+        .expect("encode");
+        let pol = tmp.path().join("policy");
+        let mut args = train_args(&data, &pol, 2);
+        (args.input, args.preset, args.dlp) = (Input::Dlp, NetPreset::Tiny, Some(model.clone()));
+        train(args).expect("train dlp");
+        let spec = PolicySpec::load(&pol).expect("spec");
+        assert_eq!(spec.fields.entities, "particles");
+        assert_eq!(spec.net.views, 2);
+        let src = crate::pixels::DlpSource::load(&pol).expect("dlp.json").expect("recorded");
+        assert_eq!(src.hash, crate::pixels::model_hash(&model).expect("hash"));
+        let mut ev = eval_args_for(1);
+        (ev.policy, ev.episodes, ev.batch, ev.gifs, ev.ddim) = (pol.clone(), 2, 2, 1, Some(2));
+        ev.env.episode_len = Some(6);
+        ev.out = Some(tmp.path().join("eval"));
+        let r = eval_policy(&ev).expect("eval");
+        assert_eq!((r.input.as_str(), r.per_episode.len()), ("dlp", 2));
+        let out = tmp.path().join("eval");
+        assert!(out.join(EVAL_JSON).exists() && out.join("episode0.gif").exists());
+        assert_eq!(r.imagination.as_deref(), Some("imagination.png"));
+        assert!(out.join("imagination.png").exists());
+        // Another DLP (same config, other weights) is refused.
+        let (cfg2, _, _) = ec_dlp::train::load_model(&model, &Device::Cpu).expect("load");
+        let (vm2, _m2) = ec_dlp::train::new_model(&cfg2, 7, &Device::Cpu).expect("model");
+        let other = tmp.path().join("other-dlp");
+        ec_dlp::train::save_model(&other, &cfg2, &vm2).expect("save");
+        ev.dlp = Some(other);
+        let e = eval_policy(&ev).err().map(|e| e.to_string()).unwrap_or_default();
+        assert!(e.contains("is not the one the policy"), "{e}");
     }
 }
