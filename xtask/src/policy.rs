@@ -29,7 +29,7 @@ pub enum Input {
     Dlp,
 }
 
-#[derive(Clone, Copy, Debug, ValueEnum)]
+#[derive(Clone, Copy, Debug, ValueEnum, Serialize)]
 pub enum NetPreset {
     Cpu,
     Paper,

@@ -1,30 +1,71 @@
-//! `reproduce`: the whole pipeline on a preset.
+//! `reproduce`: the whole pipeline on a preset, from nothing to the paper's table.
 //!
-//! Stages of the full pipeline: random-policy images → DLP training → expert demonstrations →
-//! particle encoding → policy training → evaluation → report. Only the stages whose crates exist
-//! run; the others are listed as "not built yet" in the plan and in REPORT.md, never faked.
+//! Stages: random-policy images → DLP training → expert demonstrations → particle encoding →
+//! policy training (EC-Diffuser on DLP particles and on ground-truth state) → evaluation →
+//! report. Every stage writes into its own directory of the run, named
+//! `<kind>-<label>-<hash>` after a hash of its configuration (which includes the hashes of the
+//! stages it reads), and is complete once its `stage.json` exists. A rerun skips complete
+//! stages; a killed run continues: the training stages resume from their checkpoints (exactly),
+//! the others are redone from scratch (their directory is cleared first). Nothing is faked: a
+//! stage that fails stops the run with its error.
 
-use anyhow::{Context, Result};
+use crate::collect::{EnvArgs, EnvName};
+use crate::policy::{EvalArgs, EvalReport, Input, NetPreset, TrainArgs};
+use anyhow::{Context, Result, bail};
 use clap::{Args, ValueEnum};
 use ec_data::atomic::write_atomic;
-use ec_data::metrics::MetricsSummary;
-use ec_data::seeds::SeedDomain;
-use ec_sim_push::rollout::{self, PolicyKind};
+use ec_data::metrics::{MeanStd, MetricsSummary};
+use ec_sim_push::rollout::{self, Existing, PolicyKind};
 use ec_sim_push::{PushEnvConfig, Task};
+use indicatif::{ProgressBar, ProgressStyle};
+use serde::{Deserialize, Serialize};
+use serde_json::{Value, json};
 use std::fmt::Write as _;
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 use std::time::Instant;
 
-#[derive(Clone, Copy, Debug, PartialEq, Eq, ValueEnum)]
+/// The paper's numbers (`/work/shared/docs/paper-results.json`, copied so a clean clone has it).
+const PAPER_RESULTS: &str = include_str!("paper-results.json");
+/// Marks a finished stage: its configuration, result and wall time.
+const STAGE_FILE: &str = "stage.json";
+const REPORT_FILE: &str = "REPORT.md";
+const RESULTS_FILE: &str = "results.json";
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq, ValueEnum, Serialize, Deserialize)]
 pub enum Preset {
-    /// Toy sizes, minutes on 2 cores (CI).
+    /// The whole pipeline at toy sizes, minutes on 2 cores (CI): plumbing, not quality.
     Smoke,
     /// PushCube 1 and 2 cubes from pixels, about an hour on 2 cores (default).
     Quick,
-    /// The paper's PushCube and PushT tables at CPU scale (overnight).
+    /// The paper's PushCube and PushT tables (1/2/3 objects) at CPU scale (overnight).
     Cpu,
-    /// The paper's hyper-parameters (large machines).
+    /// The paper's hyper-parameters: 128 px, 2000 demos, the paper models (large machines).
     Paper,
+}
+
+/// The methods of the table.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, ValueEnum, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum Method {
+    /// EC-Diffuser on DLP particles of two rendered views (the paper's main method).
+    Dlp,
+    /// EC-Diffuser on ground-truth entity states (the paper's "ground-truth state" input).
+    Gt,
+}
+
+impl Method {
+    fn name(self) -> &'static str {
+        match self {
+            Method::Dlp => "EC-Diffuser (DLP, pixels)",
+            Method::Gt => "EC-Diffuser (ground-truth state)",
+        }
+    }
+    fn key(self) -> &'static str {
+        match self {
+            Method::Dlp => "dlp",
+            Method::Gt => "gt",
+        }
+    }
 }
 
 #[derive(Args, Debug)]
@@ -34,136 +75,793 @@ pub struct ReproduceArgs {
     /// Run directory (default data/reproduce-<preset>).
     #[arg(long)]
     pub out: Option<PathBuf>,
-    /// Print the stage plan and exit.
+    /// Print the stage plan with estimated times and exit.
     #[arg(long)]
     pub dry_run: bool,
+    /// Environments (default: the preset's).
+    #[arg(long, value_enum, value_delimiter = ',', num_args = 1..)]
+    pub envs: Option<Vec<EnvName>>,
+    /// Methods (default: the preset's).
+    #[arg(long, value_enum, value_delimiter = ',', num_args = 1..)]
+    pub methods: Option<Vec<Method>>,
+    /// Object counts (default: the preset's).
+    #[arg(long, value_delimiter = ',', num_args = 1..)]
+    pub objects: Option<Vec<usize>>,
+    /// Training seeds per cell (mean ± std over them).
+    #[arg(long)]
+    pub seeds: Option<usize>,
 }
 
-struct Plan {
-    /// (task, objects, demo episodes)
-    envs: Vec<(Task, usize, usize)>,
+/// Every size of a run.
+#[derive(Debug, Clone, Serialize)]
+struct Sizes {
+    tasks: Vec<Task>,
+    objects: Vec<usize>,
+    methods: Vec<Method>,
+    seeds: usize,
+    /// Episode length override (toy runs); `None`: the paper's per object count.
+    episode_len: Option<usize>,
+    image_res: usize,
+    random_episodes: usize,
+    dlp_preset: &'static str,
+    dlp_epochs: usize,
+    dlp_batch: Option<usize>,
+    demos: usize,
+    net: NetPreset,
+    train_steps: usize,
     eval_episodes: usize,
+    eval_batch: usize,
+    ddim: Option<usize>,
+    gifs: usize,
 }
 
-fn plan(p: Preset) -> Plan {
+fn sizes(p: Preset) -> Sizes {
     match p {
-        Preset::Smoke => {
-            Plan { envs: vec![(Task::PushCube, 1, 8), (Task::PushT, 1, 4)], eval_episodes: 8 }
-        }
-        Preset::Quick => Plan {
-            envs: vec![(Task::PushCube, 1, 500), (Task::PushCube, 2, 500)],
-            eval_episodes: 96,
+        Preset::Smoke => Sizes {
+            tasks: vec![Task::PushCube, Task::PushT],
+            objects: vec![1],
+            methods: vec![Method::Dlp, Method::Gt],
+            seeds: 1,
+            episode_len: Some(8),
+            image_res: 64,
+            random_episodes: 6,
+            dlp_preset: "cpu",
+            dlp_epochs: 1,
+            dlp_batch: Some(8),
+            demos: 6,
+            net: NetPreset::Tiny,
+            train_steps: 20,
+            eval_episodes: 4,
+            eval_batch: 4,
+            ddim: Some(2),
+            gifs: 1,
         },
-        Preset::Cpu | Preset::Paper => Plan {
-            envs: [1, 2, 3]
-                .into_iter()
-                .flat_map(|n| [(Task::PushCube, n, 2000), (Task::PushT, n, 2000)])
-                .collect(),
+        Preset::Quick => Sizes {
+            tasks: vec![Task::PushCube],
+            objects: vec![1, 2],
+            methods: vec![Method::Dlp],
+            seeds: 1,
+            episode_len: None,
+            image_res: 64,
+            random_episodes: 100,
+            dlp_preset: "cpu",
+            dlp_epochs: 2,
+            dlp_batch: None,
+            demos: 200,
+            net: NetPreset::Cpu,
+            train_steps: 3000,
             eval_episodes: 96,
+            eval_batch: 16,
+            ddim: Some(3),
+            gifs: 2,
+        },
+        Preset::Cpu => Sizes {
+            tasks: vec![Task::PushCube, Task::PushT],
+            objects: vec![1, 2, 3],
+            methods: vec![Method::Dlp, Method::Gt],
+            seeds: 3,
+            episode_len: None,
+            image_res: 64,
+            random_episodes: 300,
+            dlp_preset: "cpu",
+            dlp_epochs: 10,
+            dlp_batch: None,
+            demos: 1000,
+            net: NetPreset::Cpu,
+            train_steps: 30_000,
+            eval_episodes: 96,
+            eval_batch: 16,
+            ddim: None,
+            gifs: 2,
+        },
+        Preset::Paper => Sizes {
+            tasks: vec![Task::PushCube, Task::PushT],
+            objects: vec![1, 2, 3],
+            methods: vec![Method::Dlp, Method::Gt],
+            seeds: 5,
+            episode_len: None,
+            image_res: 128,
+            random_episodes: 1000,
+            dlp_preset: "paper",
+            dlp_epochs: 60,
+            dlp_batch: None,
+            demos: 2000,
+            net: NetPreset::Paper,
+            train_steps: 500_000,
+            eval_episodes: 96,
+            eval_batch: 16,
+            ddim: None,
+            gifs: 2,
         },
     }
 }
 
-const NOT_BUILT: [(&str, &str); 5] = [
-    ("random-policy images", "needs the renderer (issue 'ec-render')"),
-    ("DLP training", "needs ec-dlp (issue 'ec-dlp')"),
-    ("particle encoding", "needs ec-dlp (issue 'ec-dlp')"),
-    ("policy training", "needs ec-transformer / ec-diffusion (issue 'EC-Diffuser')"),
-    ("policy evaluation", "needs a trained policy (issue 'EC-Diffuser')"),
-];
+/// Seconds per unit of work on this 2-core machine (measured with the smoke and quick presets;
+/// estimates only, for the plan and the progress display).
+mod rate {
+    /// Environment step with rendering of two 64 px views (collection).
+    pub const COLLECT_STEP_IMAGES: f64 = 0.004;
+    pub const COLLECT_STEP: f64 = 0.001;
+    /// One DLP training image (cpu preset, 64 px); the paper preset is ~8× dearer.
+    pub const DLP_IMAGE: f64 = 0.1;
+    /// One DLP encoding of an image (cpu preset).
+    pub const ENCODE_IMAGE: f64 = 0.004;
+    /// One policy optimiser step (batch 32 × 2) per token of the window, cpu net.
+    pub const TRAIN_STEP_TOKEN_CPU: f64 = 0.006;
+    pub const TRAIN_STEP_TOKEN_TINY: f64 = 0.0025;
+    pub const TRAIN_STEP_TOKEN_PAPER: f64 = 0.03;
+    /// One MPC environment step per sampler step per token (batch 16).
+    pub const EVAL_STEP_TOKEN: f64 = 0.0002;
+}
+
+/// One stage of the plan.
+#[derive(Debug, Clone)]
+struct Stage {
+    kind: &'static str,
+    label: String,
+    /// Everything its output depends on (including the hashes of the stages it reads).
+    config: Value,
+    /// Training stages resume from their checkpoints; the others restart from an empty
+    /// directory.
+    resumable: bool,
+    est_secs: f64,
+    job: Job,
+}
+
+#[derive(Debug, Clone)]
+enum Job {
+    RandomImages { cfg: PushEnvConfig, episodes: usize, res: usize },
+    Dlp { images: Vec<usize>, preset: &'static str, epochs: usize, batch: Option<usize> },
+    Demos { cfg: PushEnvConfig, episodes: usize, res: Option<usize> },
+    Encode { demos: usize, dlp: usize },
+    Train { data: usize, dlp: Option<usize>, method: Method, seed: usize },
+    Eval { policy: usize, cfg: PushEnvConfig, method: Method, seed: usize },
+}
+
+impl Stage {
+    fn hash(&self) -> String {
+        let h = xxhash_rust::xxh3::xxh3_64(self.config.to_string().as_bytes());
+        format!("{:08x}", h >> 32)
+    }
+    fn dir(&self, out: &Path) -> PathBuf {
+        out.join(format!("{}-{}-{}", self.kind, self.label, self.hash()))
+    }
+}
+
+fn env_label(cfg: &PushEnvConfig) -> String {
+    format!("{}-{}", cfg.task.name(), cfg.num_objects)
+}
+
+fn env_cfg(task: Task, n: usize, s: &Sizes) -> PushEnvConfig {
+    let mut c = PushEnvConfig::new(task, n);
+    if let Some(l) = s.episode_len {
+        c.episode_len = l;
+    }
+    c
+}
+
+/// Tokens of one denoiser window: the action token plus every entity of every horizon step.
+fn tokens(method: Method, cfg: &PushEnvConfig, s: &Sizes) -> f64 {
+    let per_step = match method {
+        Method::Dlp => 2 * if s.dlp_preset == "paper" { 24 } else { 12 },
+        Method::Gt => cfg.num_objects + 1,
+    };
+    (1 + 5 * per_step) as f64
+}
+
+fn build_plan(s: &Sizes) -> Vec<Stage> {
+    let mut st: Vec<Stage> = Vec::new();
+    let hash_of = |st: &Vec<Stage>, i: usize| st[i].hash();
+    let dlp_on = s.methods.contains(&Method::Dlp);
+    for &task in &s.tasks {
+        let cfgs: Vec<PushEnvConfig> = s.objects.iter().map(|&n| env_cfg(task, n, s)).collect();
+        // DLP: one model per task, on random-policy images of every object count.
+        let dlp = if dlp_on {
+            let mut imgs = Vec::new();
+            for c in &cfgs {
+                let steps = (s.random_episodes * c.episode_len) as f64;
+                st.push(Stage {
+                    kind: "images",
+                    label: env_label(c),
+                    config: json!({"env": c, "policy": "random", "episodes": s.random_episodes, "res": s.image_res, "base_seed": 0}),
+                    resumable: false,
+                    est_secs: steps * rate::COLLECT_STEP_IMAGES,
+                    job: Job::RandomImages { cfg: c.clone(), episodes: s.random_episodes, res: s.image_res },
+                });
+                imgs.push(st.len() - 1);
+            }
+            let n_img: usize = cfgs.iter().map(|c| s.random_episodes * c.episode_len * 2).sum();
+            let cost = if s.dlp_preset == "paper" { 8.0 } else { 1.0 };
+            st.push(Stage {
+                kind: "dlp",
+                label: task.name().into(),
+                config: json!({"images": imgs.iter().map(|&i| hash_of(&st, i)).collect::<Vec<_>>(), "preset": s.dlp_preset, "epochs": s.dlp_epochs, "batch": s.dlp_batch, "seed": 0}),
+                resumable: true,
+                est_secs: (n_img * s.dlp_epochs) as f64 * 0.9 * rate::DLP_IMAGE * cost,
+                job: Job::Dlp { images: imgs, preset: s.dlp_preset, epochs: s.dlp_epochs, batch: s.dlp_batch },
+            });
+            Some(st.len() - 1)
+        } else {
+            None
+        };
+        for c in &cfgs {
+            let res = dlp.map(|_| s.image_res);
+            let steps = (s.demos * c.episode_len) as f64;
+            st.push(Stage {
+                kind: "demos",
+                label: env_label(c),
+                config: json!({"env": c, "policy": "expert", "episodes": s.demos, "res": res, "base_seed": 0}),
+                resumable: false,
+                est_secs: steps
+                    * if res.is_some() { rate::COLLECT_STEP_IMAGES } else { rate::COLLECT_STEP },
+                job: Job::Demos { cfg: c.clone(), episodes: s.demos, res },
+            });
+            let demos = st.len() - 1;
+            let encoded = dlp.map(|d| {
+                st.push(Stage {
+                    kind: "particles",
+                    label: env_label(c),
+                    config: json!({"demos": hash_of(&st, demos), "dlp": hash_of(&st, d)}),
+                    resumable: false,
+                    est_secs: ((s.demos + 1) * c.episode_len * 2) as f64 * rate::ENCODE_IMAGE,
+                    job: Job::Encode { demos, dlp: d },
+                });
+                st.len() - 1
+            });
+            for &method in &s.methods {
+                let data = match method {
+                    Method::Dlp => encoded.unwrap_or(demos),
+                    Method::Gt => demos,
+                };
+                let tok = tokens(method, c, s);
+                let per_tok = match s.net {
+                    NetPreset::Tiny => rate::TRAIN_STEP_TOKEN_TINY,
+                    NetPreset::Cpu => rate::TRAIN_STEP_TOKEN_CPU,
+                    NetPreset::Paper | NetPreset::PaperLarge => rate::TRAIN_STEP_TOKEN_PAPER,
+                };
+                for seed in 0..s.seeds {
+                    st.push(Stage {
+                        kind: "policy",
+                        label: format!("{}-{}-seed{seed}", method.key(), env_label(c)),
+                        config: json!({"data": hash_of(&st, data), "dlp": (method == Method::Dlp).then(|| dlp.map(|d| hash_of(&st, d))), "method": method, "net": format!("{:?}", s.net), "steps": s.train_steps, "seed": 42 + seed}),
+                        resumable: true,
+                        est_secs: s.train_steps as f64 * tok * per_tok,
+                        job: Job::Train {
+                            data,
+                            dlp: if method == Method::Dlp { dlp } else { None },
+                            method,
+                            seed,
+                        },
+                    });
+                    let policy = st.len() - 1;
+                    let sampler_steps = s.ddim.unwrap_or(5) as f64;
+                    let render = if method == Method::Dlp { 2.0 } else { 1.0 };
+                    st.push(Stage {
+                        kind: "eval",
+                        label: format!("{}-{}-seed{seed}", method.key(), env_label(c)),
+                        config: json!({"policy": hash_of(&st, policy), "env": c, "episodes": s.eval_episodes, "batch": s.eval_batch, "ddim": s.ddim, "seed": seed, "gifs": s.gifs}),
+                        resumable: false,
+                        est_secs: (s.eval_episodes * c.episode_len) as f64
+                            * (sampler_steps * tok * rate::EVAL_STEP_TOKEN
+                                + render * rate::COLLECT_STEP_IMAGES),
+                        job: Job::Eval { policy, cfg: c.clone(), method, seed },
+                    });
+                }
+            }
+        }
+    }
+    st
+}
+
+fn fmt_secs(s: f64) -> String {
+    if s < 90.0 {
+        format!("{s:.0} s")
+    } else if s < 5400.0 {
+        format!("{:.1} min", s / 60.0)
+    } else {
+        format!("{:.1} h", s / 3600.0)
+    }
+}
+
+/// What a finished stage left in its `stage.json`.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+struct StageRecord {
+    kind: String,
+    label: String,
+    config: Value,
+    /// Wall time of the invocation that finished the stage (a resumed training stage counts
+    /// only its last invocation).
+    seconds: f64,
+    resumed: bool,
+    result: Value,
+}
+
+fn env_name(t: Task) -> EnvName {
+    match t {
+        Task::PushCube => EnvName::PushCube,
+        Task::PushT => EnvName::PushT,
+    }
+}
+
+fn bar(len: u64, what: &str) -> ProgressBar {
+    let pb = ProgressBar::new(len);
+    pb.set_style(
+        ProgressStyle::with_template(&format!("{what} [{{bar:30}}] {{pos}}/{{len}} ETA {{eta}}"))
+            .unwrap_or_else(|_| ProgressStyle::default_bar())
+            .progress_chars("=> "),
+    );
+    pb
+}
+
+/// Hard-links a dataset's files into `dst` (shards are never modified in place; the copy of
+/// `dataset.json` is rewritten there, so the source is untouched).
+fn link_dataset(src: &Path, dst: &Path) -> Result<()> {
+    let ds = ec_data::dataset::Dataset::open_unverified(src)
+        .with_context(|| format!("opening {}", src.display()))?;
+    for g in &ds.meta().groups {
+        for sh in &g.shards {
+            let (a, b) = (src.join(&sh.file), dst.join(&sh.file));
+            if std::fs::hard_link(&a, &b).is_err() {
+                std::fs::copy(&a, &b).with_context(|| format!("copying {}", a.display()))?;
+            }
+        }
+    }
+    std::fs::copy(src.join(ec_data::dataset::META_FILE), dst.join(ec_data::dataset::META_FILE))?;
+    Ok(())
+}
+
+/// Runs one stage's job in `dir`; returns its result for `stage.json`.
+fn run_job(st: &Stage, dir: &Path, dirs: &[PathBuf], s: &Sizes) -> Result<Value> {
+    let collect = |cfg: &PushEnvConfig, kind: PolicyKind, eps: usize, res: Option<usize>| {
+        let mut r = match res {
+            Some(res) => Some(crate::pixels::renderer(&["front".into(), "side".into()], res)?),
+            None => None,
+        };
+        let pb = bar(eps as u64, &format!("{} {}", kind.name(), env_label(cfg)));
+        let sum = rollout::collect_dataset(
+            cfg,
+            kind,
+            eps,
+            0,
+            16,
+            dir,
+            Existing::Overwrite,
+            r.as_mut().map(|r| r as &mut dyn ec_render::SceneRenderer),
+            |n| pb.set_position(n as u64),
+        )?;
+        pb.finish_and_clear();
+        let m = MetricsSummary::from_episodes(&sum.metrics).context("no episodes")?;
+        anyhow::Ok(json!({"episodes": eps, "success": m.success, "summary": m}))
+    };
+    match &st.job {
+        Job::RandomImages { cfg, episodes, res } => {
+            collect(cfg, PolicyKind::Random, *episodes, Some(*res))
+        }
+        Job::Demos { cfg, episodes, res } => collect(cfg, PolicyKind::Expert, *episodes, *res),
+        Job::Dlp { images, preset, epochs, batch } => {
+            crate::dlp::train_dlp(crate::dlp::TrainDlpArgs {
+                data: images.iter().map(|&i| dirs[i].clone()).collect(),
+                preset: (*preset).into(),
+                epochs: *epochs,
+                batch: *batch,
+                max_minutes: None,
+                out: dir.to_path_buf(),
+                seed: 0,
+                checkpoint_every: 200,
+                log_every: 10,
+                val_images: 256,
+            })?;
+            Ok(json!({"model": "last", "loss_png": "loss.png"}))
+        }
+        Job::Encode { demos, dlp } => {
+            link_dataset(&dirs[*demos], dir)?;
+            crate::dlp::encode(crate::dlp::EncodeArgs {
+                dlp: dirs[*dlp].join("last"),
+                data: dir.to_path_buf(),
+                out: dir.to_path_buf(),
+                batch: 64,
+            })?;
+            Ok(json!({}))
+        }
+        Job::Train { data, dlp, method, seed } => {
+            crate::policy::train(TrainArgs {
+                data: dirs[*data].clone(),
+                input: match method {
+                    Method::Dlp => Input::Dlp,
+                    Method::Gt => Input::Gt,
+                },
+                preset: s.net,
+                steps: s.train_steps,
+                out: dir.to_path_buf(),
+                checkpoint_every: (s.train_steps / 10).clamp(1, 1000),
+                log_every: (s.train_steps / 100).clamp(1, 100),
+                lr: None,
+                idle_tail: None,
+                dlp: dlp.map(|d| dirs[d].join("last")),
+                seed: Some(42 + *seed as u64),
+            })?;
+            let log = std::fs::read_to_string(dir.join("log.jsonl")).unwrap_or_default();
+            let last = log.lines().last().and_then(|l| serde_json::from_str::<Value>(l).ok());
+            Ok(
+                json!({"final_loss": last.as_ref().map(|v| v["loss"].clone()), "loss_png": "loss.png"}),
+            )
+        }
+        Job::Eval { policy, cfg, seed, .. } => {
+            let r = crate::policy::eval_policy(&EvalArgs {
+                policy: dirs[*policy].clone(),
+                env: EnvArgs {
+                    env: env_name(cfg.task),
+                    objects: cfg.num_objects,
+                    num_colors: None,
+                    rand_color: false,
+                    episode_len: Some(cfg.episode_len),
+                },
+                episodes: s.eval_episodes,
+                seed: *seed as u64,
+                batch: s.eval_batch,
+                ddim: s.ddim,
+                json: false,
+                dlp: None,
+                out: Some(dir.to_path_buf()),
+                gifs: s.gifs,
+            })?;
+            Ok(serde_json::to_value(r)?)
+        }
+    }
+}
 
 pub fn reproduce(a: ReproduceArgs) -> Result<()> {
     let name = format!("{:?}", a.preset).to_lowercase();
     let out = a.out.clone().unwrap_or_else(|| PathBuf::from(format!("data/reproduce-{name}")));
-    let p = plan(a.preset);
-    println!("reproduce --preset {name} → {}", out.display());
-    println!("stages:");
-    for (t, n, e) in &p.envs {
-        println!("  [run]       expert demonstrations: {} × {n}, {e} episodes", t.name());
-        println!(
-            "  [run]       expert evaluation:     {} × {n}, {} episodes",
-            t.name(),
-            p.eval_episodes
-        );
+    let mut s = sizes(a.preset);
+    if let Some(e) = &a.envs {
+        s.tasks = e
+            .iter()
+            .map(|e| match e {
+                EnvName::PushCube => Ok(Task::PushCube),
+                EnvName::PushT => Ok(Task::PushT),
+                EnvName::Kitchen => {
+                    bail!("--envs kitchen: the kitchen is not in the reproduce pipeline yet")
+                }
+            })
+            .collect::<Result<_>>()?;
     }
-    for (s, why) in NOT_BUILT {
-        println!("  [not built] {s}: {why}");
+    if let Some(m) = &a.methods {
+        s.methods = m.clone();
+    }
+    if let Some(o) = &a.objects {
+        if o.contains(&0) {
+            bail!("--objects must be ≥ 1, got {o:?}");
+        }
+        s.objects = o.clone();
+    }
+    if let Some(n) = a.seeds {
+        if n == 0 {
+            bail!("--seeds must be ≥ 1");
+        }
+        s.seeds = n;
+    }
+    let plan = build_plan(&s);
+    let dirs: Vec<PathBuf> = plan.iter().map(|st| st.dir(&out)).collect();
+    let done = |i: usize| read_record(&dirs[i]).is_some_and(|r| r.config == plan[i].config);
+    println!("reproduce --preset {name} → {}", out.display());
+    let total_est: f64 =
+        plan.iter().enumerate().filter(|(i, _)| !done(*i)).map(|(_, st)| st.est_secs).sum();
+    println!("{} stages, estimated {} left on 2 cores:", plan.len(), fmt_secs(total_est));
+    for (i, st) in plan.iter().enumerate() {
+        println!(
+            "  [{:>2}] {:<9} {:<28} {:>9}  {}",
+            i + 1,
+            st.kind,
+            st.label,
+            if done(i) { "done".to_string() } else { format!("~{}", fmt_secs(st.est_secs)) },
+            dirs[i].file_name().map(|f| f.to_string_lossy().to_string()).unwrap_or_default()
+        );
     }
     if a.dry_run {
         return Ok(());
     }
     std::fs::create_dir_all(&out).with_context(|| format!("creating {}", out.display()))?;
-    let mut report = String::new();
-    writeln!(report, "# EC-Diffuser reproduction: preset `{name}`\n")?;
-    writeln!(report, "Stages not built yet (nothing is faked; these rows are missing):\n")?;
-    for (s, why) in NOT_BUILT {
-        writeln!(report, "- {s}: {why}")?;
-    }
-    writeln!(report, "\n## Scripted expert (the demonstrator)\n")?;
-    writeln!(
-        report,
-        "| env | objects | demos | demo success | eval episodes | eval success | avg obj dist (m) | avg ori dist (rad) |"
-    )?;
-    writeln!(report, "|---|---|---|---|---|---|---|---|")?;
-    let mut results = Vec::new();
-    for (task, n, episodes) in p.envs {
-        let cfg = PushEnvConfig::new(task, n);
-        let dir = out.join(format!("demos-{}-{n}", task.name()));
+    let t_run = Instant::now();
+    let mut records = Vec::with_capacity(plan.len());
+    let mut left = total_est;
+    for (i, st) in plan.iter().enumerate() {
+        let dir = &dirs[i];
+        if let Some(r) = read_record(dir).filter(|r| r.config == st.config) {
+            records.push((r, true));
+            continue;
+        }
+        println!(
+            "\n== [{}/{}] {} {} (est. {}, run elapsed {}, left ~{}) → {}",
+            i + 1,
+            plan.len(),
+            st.kind,
+            st.label,
+            fmt_secs(st.est_secs),
+            fmt_secs(t_run.elapsed().as_secs_f64()),
+            fmt_secs(left),
+            dir.display()
+        );
+        let resumed = dir.exists() && st.resumable;
+        if dir.exists() && !st.resumable {
+            // An interrupted non-resumable stage starts over.
+            std::fs::remove_dir_all(dir).with_context(|| format!("clearing {}", dir.display()))?;
+        }
+        std::fs::create_dir_all(dir)?;
         let t0 = Instant::now();
-        let demo = if dir.join(ec_data::dataset::META_FILE).exists() {
-            let ds = ec_data::dataset::Dataset::open_unverified(&dir)
-                .with_context(|| format!("reopening finished stage {}", dir.display()))?;
-            println!("demos {} × {n}: cached at {}", task.name(), dir.display());
-            let ok = ds.meta().episodes.iter().filter(|e| e.success).count();
-            ok as f64 / ds.num_episodes() as f64
-        } else {
-            println!("demos {} × {n}: collecting {episodes} episodes", task.name());
-            // An unfinished collection (killed mid-stage) is redone from scratch.
-            let s = rollout::collect_dataset(
-                &cfg,
-                PolicyKind::Expert,
-                episodes,
-                0,
-                16,
-                &dir,
-                rollout::Existing::Overwrite,
-                None,
-                |_| {},
-            )?;
-            MetricsSummary::from_episodes(&s.metrics).context("no episodes")?.success.mean
+        let result = run_job(st, dir, &dirs, &s)
+            .with_context(|| format!("stage {} {} ({})", st.kind, st.label, dir.display()))?;
+        let rec = StageRecord {
+            kind: st.kind.into(),
+            label: st.label.clone(),
+            config: st.config.clone(),
+            seconds: t0.elapsed().as_secs_f64(),
+            resumed,
+            result,
         };
-        let seeds = rollout::seeds_for(SeedDomain::Eval, 0, p.eval_episodes);
-        let mut metrics = Vec::new();
-        rollout::run_episodes(&cfg, PolicyKind::Expert, &seeds, 16, None, |r| {
-            metrics.push(r.metrics);
-            Ok(())
-        })?;
-        let m = MetricsSummary::from_episodes(&metrics).context("no episodes")?;
-        let f = |x: Option<ec_data::metrics::MeanStd>| {
-            x.map(|v| format!("{:.4}", v.mean)).unwrap_or("–".into())
+        write_atomic(&dir.join(STAGE_FILE), &serde_json::to_vec_pretty(&rec)?)?;
+        println!("   done in {}", fmt_secs(rec.seconds));
+        left = (left - st.est_secs).max(0.0);
+        records.push((rec, false));
+    }
+    report(&out, &name, &s, &plan, &dirs, &records, t_run.elapsed().as_secs_f64())?;
+    println!(
+        "\nwrote {} and {}",
+        out.join(REPORT_FILE).display(),
+        out.join(RESULTS_FILE).display()
+    );
+    Ok(())
+}
+
+fn read_record(dir: &Path) -> Option<StageRecord> {
+    serde_json::from_slice(&std::fs::read(dir.join(STAGE_FILE)).ok()?).ok()
+}
+
+/// The headline metric of an environment (the paper's main table): success rate on PushCube,
+/// average orientation distance (rad, lower is better) on PushT.
+fn headline(task: Task, m: &MetricsSummary) -> Option<f64> {
+    match task {
+        Task::PushCube => Some(m.success.mean),
+        Task::PushT => m.avg_ori_dist.map(|x| x.mean),
+    }
+}
+
+fn paper_cell(paper: &Value, method: Method, task: Task, n: usize) -> Option<(f64, f64)> {
+    let pair = |v: &Value| Some((v.get(0)?.as_f64()?, v.get(1)?.as_f64()?));
+    let env = match task {
+        Task::PushCube => "push_cube",
+        Task::PushT => "push_t",
+    };
+    match method {
+        Method::Dlp => pair(&paper["main_table"][env][n.to_string()]["ec_diffuser_dlp"]),
+        Method::Gt if task == Task::PushCube => pair(
+            &paper["push_cube_input_variations_success_rate_and_fraction"]["ground_truth_state"]
+                [n.checked_sub(1)?][0],
+        ),
+        Method::Gt => None,
+    }
+}
+
+fn rel(out: &Path, p: &Path) -> String {
+    p.strip_prefix(out).unwrap_or(p).display().to_string()
+}
+
+#[allow(clippy::too_many_arguments)]
+fn report(
+    out: &Path,
+    name: &str,
+    s: &Sizes,
+    plan: &[Stage],
+    dirs: &[PathBuf],
+    records: &[(StageRecord, bool)],
+    run_secs: f64,
+) -> Result<()> {
+    let paper: Value = serde_json::from_str(PAPER_RESULTS).context("paper-results.json")?;
+    let evals: Vec<(usize, EvalReport)> = plan
+        .iter()
+        .enumerate()
+        .filter(|(_, st)| st.kind == "eval")
+        .map(|(i, _)| Ok((i, serde_json::from_value(records[i].0.result.clone())?)))
+        .collect::<Result<_>>()?;
+    let mut md = String::new();
+    writeln!(md, "# EC-Diffuser reproduction: preset `{name}`\n")?;
+    writeln!(
+        md,
+        "Run directory `{}`; {} stages ({} run now, {} reused from earlier runs); wall time of this invocation {}.\n",
+        out.display(),
+        plan.len(),
+        records.iter().filter(|r| !r.1).count(),
+        records.iter().filter(|r| r.1).count(),
+        fmt_secs(run_secs)
+    )?;
+    if name == "smoke" {
+        writeln!(
+            md,
+            "**Smoke preset: toy sizes that check the plumbing; the numbers say nothing about the method.**\n"
+        )?;
+    }
+    writeln!(md, "## Results\n")?;
+    writeln!(
+        md,
+        "Ours: mean ± std over {} training seed(s) (population std; each seed evaluated on {} episodes of its own evaluation seed stream). Paper: mean ± std over 5 seeds, 96 episodes. PushCube: success rate (↑); PushT: average orientation distance in rad (↓).\n",
+        s.seeds, s.eval_episodes
+    )?;
+    let cols: Vec<(Task, usize)> =
+        s.tasks.iter().flat_map(|&t| s.objects.iter().map(move |&n| (t, n))).collect();
+    write!(md, "| method |")?;
+    for (t, n) in &cols {
+        write!(md, " {} {n} (ours) | {} {n} (paper) |", t.name(), t.name())?;
+    }
+    writeln!(md)?;
+    writeln!(md, "|---|{}", "---|---|".repeat(cols.len()))?;
+    let mut rows_json = Vec::new();
+    let mut plot: Vec<(String, Vec<(f64, f64)>)> = Vec::new();
+    for &m in &s.methods {
+        write!(md, "| {} |", m.name())?;
+        for &(t, n) in &cols {
+            let vals: Vec<f64> = evals
+                .iter()
+                .filter(|(_, r)| r.env == t.name() && r.objects == n)
+                .filter(|(i, _)| matches!(plan[*i].job, Job::Eval { method, .. } if method == m))
+                .filter_map(|(_, r)| headline(t, &r.summary))
+                .collect();
+            let ours = MeanStd::of(&vals);
+            let p = paper_cell(&paper, m, t, n);
+            let cell = ours.map_or("–".into(), |v| format!("{:.3} ± {:.3}", v.mean, v.std));
+            let pc = p.map_or("–".into(), |(a, b)| format!("{a:.3} ± {b:.3}"));
+            write!(md, " {cell} | {pc} |")?;
+            if t == Task::PushCube
+                && let Some(v) = ours
+            {
+                let label = format!("{} push-cube", m.key());
+                match plot.iter_mut().find(|(l, _)| *l == label) {
+                    Some((_, pts)) => pts.push((n as f64, v.mean)),
+                    None => plot.push((label, vec![(n as f64, v.mean)])),
+                }
+            }
+            rows_json.push(json!({"method": m.key(), "env": t.name(), "objects": n, "metric": if t == Task::PushCube {"success_rate"} else {"avg_ori_dist_rad"}, "per_seed": vals, "ours": ours, "paper": p.map(|(a, b)| json!({"mean": a, "std": b}))}));
+        }
+        writeln!(md)?;
+    }
+    if !plot.is_empty() {
+        let series: Vec<(&str, Vec<(f64, f64)>)> =
+            plot.iter().map(|(l, p)| (l.as_str(), p.clone())).collect();
+        let img = ec_render::io::line_chart(&series, 480, 300, false);
+        ec_render::io::save_png(&out.join("success_by_objects.png"), &img)?;
+        writeln!(md, "\nSuccess rate by cube count: ![success](success_by_objects.png)")?;
+    }
+    writeln!(md, "\n### All metrics per evaluation\n")?;
+    writeln!(
+        md,
+        "| method | env | objects | seed | episodes | success | success_frac | avg obj dist (m) | max obj dist (m) | avg ori dist (rad) | eval time | media |"
+    )?;
+    writeln!(md, "|---|---|---|---|---|---|---|---|---|---|---|---|")?;
+    let f = |x: Option<MeanStd>| x.map_or("–".into(), |v| format!("{:.4}", v.mean));
+    for (i, r) in &evals {
+        let Job::Eval { method, seed, .. } = plan[*i].job else { continue };
+        let d = rel(out, &dirs[*i]);
+        let mut media: Vec<String> = r.gifs.iter().map(|g| format!("[{g}]({d}/{g})")).collect();
+        if let Some(im) = &r.imagination {
+            media.push(format!("[imagination]({d}/{im})"));
+        }
+        writeln!(
+            md,
+            "| {} | {} | {} | {seed} | {} | {:.3} | {:.3} | {} | {} | {} | {} | {} |",
+            method.key(),
+            r.env,
+            r.objects,
+            r.episodes,
+            r.summary.success.mean,
+            r.summary.success_frac.mean,
+            f(r.summary.avg_obj_dist),
+            f(r.summary.max_obj_dist),
+            f(r.summary.avg_ori_dist),
+            fmt_secs(r.seconds),
+            media.join(" ")
+        )?;
+    }
+    writeln!(md, "\n## Scripted expert (the demonstrator)\n")?;
+    writeln!(md, "| env | objects | demos | demo success |")?;
+    writeln!(md, "|---|---|---|---|")?;
+    for (i, st) in plan.iter().enumerate().filter(|(_, st)| st.kind == "demos") {
+        let Job::Demos { cfg, episodes, .. } = &st.job else { continue };
+        let succ = records[i].0.result["success"]["mean"].as_f64().unwrap_or(f64::NAN);
+        writeln!(md, "| {} | {} | {episodes} | {succ:.3} |", cfg.task.name(), cfg.num_objects)?;
+    }
+    writeln!(md, "\n## Metric definitions\n")?;
+    writeln!(
+        md,
+        "Taken at the final step of each episode (ec-diffuser-spec §4): **success** = every object within its threshold (cubes: xy distance < 0.04 m; T-blocks: yaw distance < 0.3 rad); **success_frac** = fraction of objects within it; **avg / max obj dist** = mean / max over objects of the xy distance to the goal (m); **avg ori dist** = mean over T-blocks of |yaw − yaw_goal| the shorter way round (rad, ≤ π). The MPC policy samples a plan at every step from the current observation and the goal and executes its first action."
+    )?;
+    writeln!(md, "\n## Stages, training times and plots\n")?;
+    writeln!(md, "| # | stage | label | wall time | status | output |")?;
+    writeln!(md, "|---|---|---|---|---|---|")?;
+    for (i, (r, cached)) in records.iter().enumerate() {
+        let d = rel(out, &dirs[i]);
+        let mut link = format!("[{d}]({d})");
+        if let Some(p) = r.result["loss_png"].as_str() {
+            write!(link, " [loss]({d}/{p})")?;
+        }
+        let status = match (cached, r.resumed) {
+            (true, _) => "reused",
+            (false, true) => "resumed",
+            (false, false) => "ran",
         };
         writeln!(
-            report,
-            "| {} | {n} | {episodes} | {demo:.3} | {} | {:.3} | {} | {} |",
-            task.name(),
-            p.eval_episodes,
-            m.success.mean,
-            f(m.avg_obj_dist),
-            f(m.avg_ori_dist)
+            md,
+            "| {} | {} | {} | {} | {status} | {link} |",
+            i + 1,
+            r.kind,
+            r.label,
+            fmt_secs(r.seconds)
         )?;
-        println!(
-            "  expert {} × {n}: eval success {:.3} ({:.1} s)",
-            task.name(),
-            m.success.mean,
-            t0.elapsed().as_secs_f64()
-        );
-        results.push(
-            serde_json::json!({"env": task.name(), "objects": n, "demo_success": demo, "eval": m}),
-        );
     }
-    write_atomic(&out.join("REPORT.md"), report.as_bytes())?;
-    let json = serde_json::json!({"format": "ec-reproduce-results", "version": 1, "preset": name, "expert": results});
-    write_atomic(&out.join("results.json"), serde_json::to_string_pretty(&json)?.as_bytes())?;
-    println!("wrote {}", out.join("REPORT.md").display());
+    writeln!(md, "\nSizes of this run: `{}`", serde_json::to_string(s)?)?;
+    write_atomic(&out.join(REPORT_FILE), md.as_bytes())?;
+    let stages: Vec<Value> = records
+        .iter()
+        .enumerate()
+        .map(|(i, (r, cached))| json!({"kind": r.kind, "label": r.label, "dir": rel(out, &dirs[i]), "seconds": r.seconds, "reused": cached, "resumed": r.resumed}))
+        .collect();
+    let results = json!({"format": "ec-reproduce-results", "version": 2, "preset": name, "sizes": s, "table": rows_json, "evals": evals.iter().map(|(_, r)| r).collect::<Vec<_>>(), "stages": stages, "wall_seconds": run_secs});
+    write_atomic(&out.join(RESULTS_FILE), &serde_json::to_vec_pretty(&results)?)?;
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn stage_dirs_depend_on_the_configuration_and_its_inputs() {
+        let s = sizes(Preset::Smoke);
+        let a = build_plan(&s);
+        let mut s2 = sizes(Preset::Smoke);
+        s2.dlp_epochs = 2;
+        let b = build_plan(&s2);
+        let out = Path::new("run");
+        assert_eq!(a.len(), b.len());
+        for (x, y) in a.iter().zip(&b) {
+            // A DLP change reaches the DLP, the particles, the DLP policies and their evals;
+            // the images, the demos and the ground-truth branch are reused.
+            let depends_on_dlp = x.kind == "dlp"
+                || x.kind == "particles"
+                || (matches!(x.kind, "policy" | "eval") && x.label.starts_with("dlp-"));
+            assert_eq!(x.dir(out) != y.dir(out), depends_on_dlp, "{} {}", x.kind, x.label);
+        }
+        // Every directory is distinct.
+        let mut d: Vec<PathBuf> = a.iter().map(|x| x.dir(out)).collect();
+        d.sort();
+        d.dedup();
+        assert_eq!(d.len(), a.len());
+    }
+
+    #[test]
+    fn paper_numbers_are_found() {
+        let p: Value = serde_json::from_str(PAPER_RESULTS).expect("json");
+        assert_eq!(paper_cell(&p, Method::Dlp, Task::PushCube, 1), Some((0.948, 0.015)));
+        assert_eq!(paper_cell(&p, Method::Dlp, Task::PushT, 3), Some((0.805, 0.256)));
+        assert_eq!(paper_cell(&p, Method::Gt, Task::PushCube, 2), Some((0.963, 0.015)));
+        assert_eq!(paper_cell(&p, Method::Gt, Task::PushT, 1), None);
+    }
 }
