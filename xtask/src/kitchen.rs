@@ -107,10 +107,12 @@ pub fn expert_eval(a: ExpertEvalArgs) -> Result<()> {
     }
     let mut metrics = Vec::with_capacity(a.episodes);
     let mut lens = Vec::with_capacity(a.episodes);
+    let mut records = Vec::with_capacity(a.episodes);
     let t0 = Instant::now();
     rollout::run_episodes(&cfg, PolicyKind::Expert, &seeds, a.batch, None, |r| {
         metrics.push(r.metrics);
         lens.push(r.len as f64);
+        records.push(r.expert.unwrap_or_default());
         pb.set_position(metrics.len() as u64);
         Ok(())
     })?;
@@ -119,11 +121,14 @@ pub fn expert_eval(a: ExpertEvalArgs) -> Result<()> {
     let m = MetricsSummary::from_episodes(&metrics).context("no episodes")?;
     let goals = m.tasks_completed.context("kitchen metrics have tasks_completed")?;
     let len = ec_data::metrics::MeanStd::of(&lens).context("no episodes")?;
+    let int_lens: Vec<usize> = lens.iter().map(|&l| l as usize).collect();
+    let per_task = rollout::task_breakdown(&records, &int_lens);
     if a.json {
         let out = serde_json::json!({
             "env": "kitchen", "episodes": a.episodes, "seed": a.seed,
             "tasks_per_episode": cfg.tasks_per_episode, "episode_cap": cfg.episode_len,
             "goals_reached": goals, "episode_len": len, "seconds": secs, "summary": m,
+            "per_task": per_task,
         });
         println!("{}", serde_json::to_string_pretty(&out)?);
     } else {
@@ -136,8 +141,47 @@ pub fn expert_eval(a: ExpertEvalArgs) -> Result<()> {
             goals.mean, goals.std, cfg.tasks_per_episode, len.mean, len.std
         );
         print!("{}", m.to_table());
+        print_breakdown(&per_task);
     }
     Ok(())
+}
+
+/// The per-task table of `expert-eval --env kitchen`: requested, done (by the first attempt of
+/// the skill, its retry, or incidentally), steps from the skill's start to done, and failures
+/// (gave up after the retry, time-out while on the task, time-out before reaching it).
+fn print_breakdown(rows: &[rollout::TaskBreakdown]) {
+    println!(
+        "{:<14} {:>9} {:>9} {:>6} {:>6} {:>6} {:>14} {:>8} {:>8} {:>8}",
+        "task",
+        "requested",
+        "completed",
+        "1st",
+        "retry",
+        "other",
+        "steps to done",
+        "gave up",
+        "t/o on",
+        "t/o before"
+    );
+    for b in rows {
+        let st = b
+            .steps_to_complete
+            .map(|m| format!("{:.1} ± {:.1}", m.mean, m.std))
+            .unwrap_or_else(|| "-".into());
+        println!(
+            "{:<14} {:>9} {:>9} {:>6} {:>6} {:>6} {:>14} {:>8} {:>8} {:>8}",
+            b.task,
+            b.requested,
+            b.completed,
+            b.first_attempt,
+            b.on_retry,
+            b.incidental,
+            st,
+            b.failures.gave_up,
+            b.failures.timeout_in_progress,
+            b.failures.timeout_not_started
+        );
+    }
 }
 
 /// `bench kitchen`: batched environment steps per second with random actions, without

@@ -17,8 +17,17 @@
 //! | hinge cabinet, microwave | grasp the handle, then follow the door's arc, the target angle leading the measured one, release when open |
 //! | kettle | grasp the handle from above, lift 8 cm, carry to the top-left burner, lower, release, up |
 //!
-//! A skill ends when its last phase is reached; a phase also ends after a step budget, so the
-//! expert never stalls. If the task is still not done, the skill is retried once.
+//! Free-space moves (clearing, to a pre-grasp pose, straight up after a release) go at the
+//! travel speed ([`ExpertParams::travel_step`], 6 cm and 0.2 rad per step); moves in contact at
+//! 3.5 cm and 0.12 rad. A skill ends when its last phase is reached; a phase that stops making
+//! progress within a few centimetres of its pose (a handle or door face blocks the fingers)
+//! counts as reached, and a phase also ends after a step budget, so the expert never stalls. If
+//! the task is still not done, the skill is retried once. The order is random, except that the
+//! kettle goes before the slide cabinet: the open sliding door blocks the hand carrying the
+//! kettle to the top-left burner.
+//!
+//! [`Expert::report`] tells, per requested task, how many attempts it took, when it was started
+//! and done, and why it was not (gave up after the retry, or the episode's time ran out).
 
 use crate::config::KitchenConfig;
 use crate::env::{Goal, KitchenEnv, down_rotation, home_q};
@@ -40,6 +49,9 @@ pub struct ExpertParams {
     pub max_step: f64,
     /// Largest turn of the target per step, rad.
     pub max_turn: f64,
+    /// The same in free-space travel phases, m and rad.
+    pub travel_step: f64,
+    pub travel_turn: f64,
     /// A waypoint is reached within this distance, m ...
     pub pos_tol: f64,
     /// ... and this angle, rad.
@@ -50,6 +62,13 @@ pub struct ExpertParams {
     pub phase_budget: usize,
     /// Weight of the orientation rows in the IK (position has weight 1).
     pub rot_weight: f64,
+    /// A pose phase that has stopped making progress (by less than 1 mm and 0.01 rad per step
+    /// for this many steps) while within the stall tolerances counts as reached: the target is
+    /// blocked by a contact or a joint limit, and waiting out the budget only wastes time.
+    pub stall_steps: usize,
+    /// Stall tolerances: position, m, and angle, rad.
+    pub stall_pos_tol: f64,
+    pub stall_rot_tol: f64,
 }
 
 impl Default for ExpertParams {
@@ -57,11 +76,16 @@ impl Default for ExpertParams {
         Self {
             max_step: 0.035,
             max_turn: 0.12,
+            travel_step: 0.06,
+            travel_turn: 0.2,
             pos_tol: 0.012,
             rot_tol: 0.08,
             pose_noise: 0.004,
             phase_budget: 40,
             rot_weight: 0.6,
+            stall_steps: 3,
+            stall_pos_tol: 0.04,
+            stall_rot_tol: 0.25,
         }
     }
 }
@@ -106,6 +130,9 @@ struct Phase {
     min_steps: usize,
     /// Ends early when this predicate on the object state holds.
     until: Option<Until>,
+    /// Free-space travel (clearing, to a pre-grasp pose, straight up after a release): moves
+    /// at the travel speed ([`ExpertParams::travel_step`], [`ExpertParams::travel_turn`]).
+    fast: bool,
 }
 
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -126,11 +153,16 @@ impl Until {
 }
 
 fn phase(target: Target, fingers: Fingers) -> Phase {
-    Phase { target, fingers, min_steps: 0, until: None }
+    Phase { target, fingers, min_steps: 0, until: None, fast: false }
+}
+
+/// A free-space move at the travel speed.
+fn travel(target: Target, fingers: Fingers) -> Phase {
+    Phase { fast: true, ..phase(target, fingers) }
 }
 
 fn hold(fingers: Fingers, steps: usize) -> Phase {
-    Phase { target: Target::Hold, fingers, min_steps: steps, until: None }
+    Phase { target: Target::Hold, fingers, min_steps: steps, until: None, fast: false }
 }
 
 /// The tool pitched 45° from straight down towards +x, turned by `yaw` about z (fingers travel
@@ -200,7 +232,7 @@ fn skill(task: Task, env: &KitchenEnv, rng: &mut ChaCha8Rng, p: &ExpertParams) -
     // First clear the area: back towards the robot and up, so travel does not sweep objects.
     let clear = DVec3::new(grip.x.min(0.45), grip.y, grip.z.max(1.15));
     let clear_rot = env.grip_site().1;
-    let mut v = vec![phase(Target::Pose(clear, clear_rot), Fingers::Open)];
+    let mut v = vec![travel(Target::Pose(clear, clear_rot), Fingers::Open)];
     match task {
         Task::BottomBurner | Task::TopBurner => {
             let k = if task == Task::BottomBurner { 1 } else { 3 };
@@ -209,7 +241,7 @@ fn skill(task: Task, env: &KitchenEnv, rng: &mut ChaCha8Rng, p: &ExpertParams) -
             let at = DVec3::new(c[0] as f64 + e.x, c[1] as f64 + e.y * 0.5, 0.916);
             let angle = -0.95 - 0.05 * draws[0];
             v.extend([
-                phase(Target::Pose(at + DVec3::Z * 0.10, down(0.0)), Fingers::Open),
+                travel(Target::Pose(at + DVec3::Z * 0.10, down(0.0)), Fingers::Open),
                 phase(Target::Pose(at, down(0.0)), Fingers::Open),
                 hold(Fingers::Close, 3),
                 Phase {
@@ -217,9 +249,10 @@ fn skill(task: Task, env: &KitchenEnv, rng: &mut ChaCha8Rng, p: &ExpertParams) -
                     fingers: Fingers::Close,
                     min_steps: 0,
                     until: Some(Until::Below(k, angle + 0.04)),
+                    fast: false,
                 },
                 hold(Fingers::Open, 3),
-                phase(Target::Offset(DVec3::Z * 0.10), Fingers::Open),
+                travel(Target::Offset(DVec3::Z * 0.10), Fingers::Open),
             ]);
         }
         Task::LightSwitch => {
@@ -228,7 +261,7 @@ fn skill(task: Task, env: &KitchenEnv, rng: &mut ChaCha8Rng, p: &ExpertParams) -
             let z = h.z + 0.055 + e.z;
             let start = DVec3::new(h.x - 0.008, h.y - 0.007 - 0.012 - 0.012, z);
             v.extend([
-                phase(
+                travel(
                     Target::Pose(start + DVec3::new(0.0, -0.03, 0.10), down(0.0)),
                     Fingers::Close,
                 ),
@@ -238,6 +271,7 @@ fn skill(task: Task, env: &KitchenEnv, rng: &mut ChaCha8Rng, p: &ExpertParams) -
                     fingers: Fingers::Close,
                     min_steps: 0,
                     until: Some(Until::Below(4, -0.62)),
+                    fast: false,
                 },
                 phase(Target::Offset(DVec3::new(0.0, -0.04, 0.0)), Fingers::Close),
                 phase(Target::Offset(DVec3::new(0.0, 0.0, 0.10)), Fingers::Open),
@@ -260,7 +294,7 @@ fn skill(task: Task, env: &KitchenEnv, rng: &mut ChaCha8Rng, p: &ExpertParams) -
                 Until::Below(i, goal + 0.03)
             };
             v.extend([
-                phase(Target::Pose(pre, rot), Fingers::Open),
+                travel(Target::Pose(pre, rot), Fingers::Open),
                 phase(Target::Pose(at, rot), Fingers::Open),
                 hold(Fingers::Close, 3),
                 Phase {
@@ -268,6 +302,7 @@ fn skill(task: Task, env: &KitchenEnv, rng: &mut ChaCha8Rng, p: &ExpertParams) -
                     fingers: Fingers::Close,
                     min_steps: 0,
                     until: Some(until),
+                    fast: false,
                 },
                 hold(Fingers::Open, 3),
                 phase(Target::Offset(DVec3::ZERO), Fingers::Open), // replaced by the back-off below
@@ -279,6 +314,7 @@ fn skill(task: Task, env: &KitchenEnv, rng: &mut ChaCha8Rng, p: &ExpertParams) -
                 fingers: Fingers::Open,
                 min_steps: 0,
                 until: None,
+                fast: false,
             });
         }
         Task::Kettle => {
@@ -288,7 +324,7 @@ fn skill(task: Task, env: &KitchenEnv, rng: &mut ChaCha8Rng, p: &ExpertParams) -
             let lift = DVec3::Z * (0.08 + e.z.abs());
             let over = DVec3::new(tl[0] as f64 + e.x, tl[1] as f64 + e.y, 0.0);
             v.extend([
-                phase(Target::KettleHandle(DVec3::Z * 0.10), Fingers::Open),
+                travel(Target::KettleHandle(DVec3::Z * 0.10), Fingers::Open),
                 phase(Target::KettleHandle(DVec3::ZERO), Fingers::Open),
                 hold(Fingers::Close, 4),
                 phase(Target::KettleHandle(lift), Fingers::Close),
@@ -301,11 +337,43 @@ fn skill(task: Task, env: &KitchenEnv, rng: &mut ChaCha8Rng, p: &ExpertParams) -
                     Fingers::Close,
                 ),
                 hold(Fingers::Open, 3),
+                // Not at the travel speed: the arm is near its reach over the back burner.
                 phase(Target::Offset(DVec3::Z * 0.10), Fingers::Open),
             ]);
         }
     }
     v
+}
+
+/// How a requested task ended in an expert episode.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum TaskOutcome {
+    /// Done (by its own skill, on the first attempt or the retry, or by another task's motion).
+    Completed,
+    /// Both attempts of its skill ran to their end without getting it done.
+    GaveUp,
+    /// The episode hit its step cap while the expert was working on it.
+    TimeoutInProgress,
+    /// The episode hit its step cap before the expert got to it.
+    TimeoutNotStarted,
+}
+
+/// What happened to one requested task in an expert episode.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct TaskRecord {
+    pub task: Task,
+    /// Position in the expert's order (0 first).
+    pub position: usize,
+    /// Attempts of its skill started (0: never worked on).
+    pub attempts: usize,
+    /// Episode step at which the expert started working on it.
+    pub started_at: Option<usize>,
+    /// Number of actions after which it counted as done.
+    pub done_at: Option<usize>,
+    /// Episode step at which the expert moved on from it (None: still on it, or never on it).
+    pub left_at: Option<usize>,
+    pub outcome: TaskOutcome,
 }
 
 /// The scripted expert of one episode.
@@ -320,11 +388,21 @@ pub struct Expert {
     phase: usize,
     phase_steps: usize,
     phase_start: DVec3,
+    /// Best position / angle error of the phase so far and steps since either improved.
+    best_err: (f64, f64),
+    stalled: usize,
     /// Kettle handle grasp pose when its skill started (the carry is planned from it).
     kettle_grasp: Option<(DVec3, DQuat)>,
     ik: IkOptions,
     last_ik_err: f64,
     last_goal_err: f64,
+    last_goal_ang: f64,
+    /// Per position in `order`: skill attempts started, first start step, done step, gave up.
+    log_attempts: Vec<usize>,
+    log_started: Vec<Option<usize>>,
+    log_done: Vec<Option<usize>>,
+    log_gave_up: Vec<bool>,
+    log_left: Vec<Option<usize>>,
 }
 
 impl Expert {
@@ -335,6 +413,14 @@ impl Expert {
         for i in (1..order.len()).rev() {
             let j = rng.random_range(0..=i);
             order.swap(i, j);
+        }
+        // The open sliding door hangs in front of the top-left burner at the height of the
+        // hand carrying the kettle (it blocked every such carry), so the kettle goes first.
+        let pos = |t: Task| order.iter().position(|&x| x == t);
+        if let (Some(k), Some(sl)) = (pos(Task::Kettle), pos(Task::SlideCabinet)) {
+            if sl < k {
+                order.swap(sl, k);
+            }
         }
         let ik = IkOptions {
             max_iters: 30,
@@ -347,18 +433,67 @@ impl Expert {
         Self {
             params,
             rng,
-            order,
             current: 0,
             attempts: 0,
             phases: Vec::new(),
             phase: 0,
             phase_steps: 0,
             phase_start: DVec3::ZERO,
+            best_err: (f64::INFINITY, f64::INFINITY),
+            stalled: 0,
             kettle_grasp: None,
             ik,
             last_ik_err: 0.0,
             last_goal_err: 0.0,
+            last_goal_ang: 0.0,
+            log_attempts: vec![0; order.len()],
+            log_started: vec![None; order.len()],
+            log_done: vec![None; order.len()],
+            log_gave_up: vec![false; order.len()],
+            log_left: vec![None; order.len()],
+            order,
         }
+    }
+
+    /// Notes the tasks `env` counts as done (call after every step; `act` does it too).
+    pub fn observe(&mut self, env: &KitchenEnv) {
+        for (i, t) in self.order.iter().enumerate() {
+            if self.log_done[i].is_none() && env.completed().contains(t) {
+                self.log_done[i] = Some(env.steps());
+            }
+        }
+    }
+
+    /// What happened to each requested task so far, in the expert's order. At the end of an
+    /// episode a task not done is [`TaskOutcome::GaveUp`] if both attempts ran out, otherwise
+    /// it timed out (in progress if it is the current task).
+    pub fn report(&self, env: &KitchenEnv) -> Vec<TaskRecord> {
+        self.order
+            .iter()
+            .enumerate()
+            .map(|(i, &task)| {
+                let done_at = self.log_done[i]
+                    .or_else(|| env.completed().contains(&task).then(|| env.steps()));
+                let outcome = if done_at.is_some() {
+                    TaskOutcome::Completed
+                } else if self.log_gave_up[i] {
+                    TaskOutcome::GaveUp
+                } else if self.log_attempts[i] > 0 {
+                    TaskOutcome::TimeoutInProgress
+                } else {
+                    TaskOutcome::TimeoutNotStarted
+                };
+                TaskRecord {
+                    task,
+                    position: i,
+                    attempts: self.log_attempts[i],
+                    started_at: self.log_started[i],
+                    done_at,
+                    left_at: self.log_left[i],
+                    outcome,
+                }
+            })
+            .collect()
     }
 
     /// The order in which the expert does the tasks.
@@ -369,11 +504,12 @@ impl Expert {
     /// `phase/phases` of the current skill, for debugging.
     pub fn debug_phase(&self) -> String {
         format!(
-            "{}/{} ik_err={:.3} goal_err={:.3}",
+            "{}/{} ik_err={:.3} goal_err={:.3} ang_err={:.3}",
             self.phase,
             self.phases.len(),
             self.last_ik_err,
-            self.last_goal_err
+            self.last_goal_err,
+            self.last_goal_ang
         )
     }
 
@@ -384,9 +520,13 @@ impl Expert {
 
     fn start_skill(&mut self, env: &KitchenEnv) {
         if let Some(t) = self.current_task() {
+            self.log_attempts[self.current] += 1;
+            self.log_started[self.current].get_or_insert(env.steps());
             self.phases = skill(t, env, &mut self.rng, &self.params);
             self.phase = 0;
             self.phase_steps = 0;
+            self.best_err = (f64::INFINITY, f64::INFINITY);
+            self.stalled = 0;
             self.phase_start = env.grip_site().0;
             self.kettle_grasp = None;
             if t == Task::Kettle {
@@ -442,6 +582,7 @@ impl Expert {
 
     /// The action for the current state of `env`: 9 values in [−1, 1].
     pub fn act(&mut self, env: &KitchenEnv) -> [f32; NUM_DOFS] {
+        self.observe(env);
         // Move on when the skill is over.
         loop {
             let Some(task) = self.current_task() else { return [0.0; NUM_DOFS] };
@@ -458,6 +599,10 @@ impl Expert {
             // Skill finished.
             self.phases.clear();
             if env.completed().contains(&task) || self.attempts >= 1 {
+                if !env.completed().contains(&task) {
+                    self.log_gave_up[self.current] = true;
+                }
+                self.log_left[self.current] = Some(env.steps());
                 self.current += 1;
                 self.attempts = 0;
             } else {
@@ -471,8 +616,19 @@ impl Expert {
         // Phase completion.
         let reached = match goal {
             Some((p, r)) => {
-                (p - grip).length() < self.params.pos_tol
-                    && r.angle_between(rot) < self.params.rot_tol
+                let (pe, ae) = ((p - grip).length(), r.angle_between(rot));
+                let (bp, ba) = self.best_err;
+                if pe < bp - 1e-3 || ae < ba - 0.01 {
+                    self.best_err = (pe.min(bp), ae.min(ba));
+                    self.stalled = 0;
+                } else {
+                    self.stalled += 1;
+                }
+                let stalled = ph.until.is_none()
+                    && self.stalled >= self.params.stall_steps
+                    && pe < self.params.stall_pos_tol
+                    && ae < self.params.stall_rot_tol;
+                (pe < self.params.pos_tol && ae < self.params.rot_tol) || stalled
             }
             None => true,
         };
@@ -484,6 +640,8 @@ impl Expert {
         if done {
             self.phase += 1;
             self.phase_steps = 0;
+            self.best_err = (f64::INFINITY, f64::INFINITY);
+            self.stalled = 0;
             self.phase_start = grip;
             return self.act(env);
         }
@@ -493,13 +651,14 @@ impl Expert {
         let mut a = [0.0f32; NUM_DOFS];
         if let Some((p, r)) = goal {
             let d = p - grip;
-            let step = if d.length() > self.params.max_step {
-                d * (self.params.max_step / d.length())
+            let (max_step, max_turn) = if ph.fast {
+                (self.params.travel_step, self.params.travel_turn)
             } else {
-                d
+                (self.params.max_step, self.params.max_turn)
             };
+            let step = if d.length() > max_step { d * (max_step / d.length()) } else { d };
             let ang = r.angle_between(rot);
-            let t = if ang > self.params.max_turn { self.params.max_turn / ang } else { 1.0 };
+            let t = if ang > max_turn { max_turn / ang } else { 1.0 };
             let target_rot = rot.slerp(r, t);
             let sol = env.kinematics().solve_ik_weighted(
                 &arm_q,
@@ -510,6 +669,7 @@ impl Expert {
             );
             self.last_ik_err = sol.pos_err;
             self.last_goal_err = d.length();
+            self.last_goal_ang = ang;
             let per_step = env.config().control.joint_speed * env.config().control_period();
             for i in 0..7 {
                 a[i] = ((sol.q[i] - arm_q[i]) / per_step).clamp(-1.0, 1.0) as f32;

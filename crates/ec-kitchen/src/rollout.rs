@@ -9,8 +9,8 @@
 use crate::batch::KitchenBatch;
 use crate::config::KitchenConfig;
 use crate::env::{ACTION_DIM, ENTITY_FEATURES, NUM_ENTITIES, OBS_DIM};
-use crate::expert::{Expert, ExpertParams};
-use crate::tasks::one_hot;
+use crate::expert::{Expert, ExpertParams, TaskOutcome, TaskRecord};
+use crate::tasks::{ALL_TASKS, one_hot};
 use anyhow::Context;
 use ec_data::dataset::{DatasetSpec, DatasetWriter, EpisodeRecord, FieldData, FieldSpec};
 use ec_data::env::{BatchEnv, EnvError};
@@ -92,6 +92,8 @@ pub struct Recorded {
     /// `[V, 3, R, R]` u8: the final frame
     pub goal_images: Vec<u8>,
     pub metrics: EpisodeMetrics,
+    /// The expert's account of each requested task (None for random actions).
+    pub expert: Option<Vec<TaskRecord>>,
 }
 
 /// Runs one episode per seed in batches of `batch`, calling `on_episode` in seed order.
@@ -144,6 +146,7 @@ pub fn run_episodes(
                 images: Vec::new(),
                 goal_images: Vec::new(),
                 metrics: e.metrics(),
+                expert: None,
             })
             .collect();
         let mut actions = vec![0f32; chunk.len() * ACTION_DIM];
@@ -192,17 +195,119 @@ pub fn run_episodes(
                 rec.goal_images = img.to_vec();
             }
         }
-        for (r, e) in recs.iter_mut().zip(envs.envs()) {
+        for ((r, e), p) in recs.iter_mut().zip(envs.envs()).zip(&policies) {
             let g = e.snapshot_goal();
             r.goal_obs = g.obs;
             r.goal_state = g.entity_state;
             r.metrics = e.metrics();
+            if let Policy::Expert(x) = p {
+                r.expert = Some(x.report(e));
+            }
         }
         for r in recs {
             on_episode(r)?;
         }
     }
     Ok(())
+}
+
+/// Why requested tasks were not done, counted over episodes.
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+pub struct TaskFailures {
+    /// Both attempts of the skill ran to their end and the task was not done.
+    pub gave_up: usize,
+    /// The episode hit its cap while the expert was working on the task.
+    pub timeout_in_progress: usize,
+    /// The episode hit its cap before the expert got to the task.
+    pub timeout_not_started: usize,
+}
+
+/// One task's results over the episodes that requested it.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct TaskBreakdown {
+    /// The original's name.
+    pub task: String,
+    /// Episodes that requested it.
+    pub requested: usize,
+    /// Episodes in which it was done.
+    pub completed: usize,
+    /// `completed / requested` (0 when never requested).
+    pub completion_rate: f64,
+    /// Done by the first attempt of its skill, by the retry, or before the expert worked on it.
+    pub first_attempt: usize,
+    pub on_retry: usize,
+    pub incidental: usize,
+    /// Steps from the first start of its skill to done (over completions by its skill).
+    pub steps_to_complete: Option<ec_data::metrics::MeanStd>,
+    /// Episode step at which it was done.
+    pub done_at: Option<ec_data::metrics::MeanStd>,
+    /// Steps spent on it when it was not done (from its skill's first start until the expert
+    /// moved on or the episode ended).
+    pub steps_when_failed: Option<ec_data::metrics::MeanStd>,
+    pub failures: TaskFailures,
+}
+
+/// The per-task breakdown of expert episodes (one row per task of [`ALL_TASKS`], in order).
+/// `episode_lens[k]` is episode k's length.
+pub fn task_breakdown(episodes: &[Vec<TaskRecord>], episode_lens: &[usize]) -> Vec<TaskBreakdown> {
+    use ec_data::metrics::MeanStd;
+    ALL_TASKS
+        .iter()
+        .map(|&task| {
+            let mut b = TaskBreakdown {
+                task: task.name().to_string(),
+                requested: 0,
+                completed: 0,
+                completion_rate: 0.0,
+                first_attempt: 0,
+                on_retry: 0,
+                incidental: 0,
+                steps_to_complete: None,
+                done_at: None,
+                steps_when_failed: None,
+                failures: TaskFailures::default(),
+            };
+            let (mut to_complete, mut done_at, mut failed) = (Vec::new(), Vec::new(), Vec::new());
+            for (recs, &len) in episodes.iter().zip(episode_lens) {
+                for r in recs.iter().filter(|r| r.task == task) {
+                    b.requested += 1;
+                    match r.outcome {
+                        TaskOutcome::Completed => {
+                            b.completed += 1;
+                            let d = r.done_at.unwrap_or(len);
+                            done_at.push(d as f64);
+                            match r.started_at {
+                                Some(s) if s < d => {
+                                    to_complete.push((d - s) as f64);
+                                    if r.attempts <= 1 {
+                                        b.first_attempt += 1;
+                                    } else {
+                                        b.on_retry += 1;
+                                    }
+                                }
+                                _ => b.incidental += 1,
+                            }
+                        }
+                        TaskOutcome::GaveUp => b.failures.gave_up += 1,
+                        TaskOutcome::TimeoutInProgress => b.failures.timeout_in_progress += 1,
+                        TaskOutcome::TimeoutNotStarted => b.failures.timeout_not_started += 1,
+                    }
+                    if r.outcome != TaskOutcome::Completed {
+                        if let Some(s) = r.started_at {
+                            failed.push(r.left_at.unwrap_or(len).saturating_sub(s) as f64);
+                        }
+                    }
+                }
+            }
+            if b.requested > 0 {
+                b.completion_rate = b.completed as f64 / b.requested as f64;
+            }
+            b.steps_to_complete = MeanStd::of(&to_complete);
+            b.done_at = MeanStd::of(&done_at);
+            b.steps_when_failed = MeanStd::of(&failed);
+            b
+        })
+        .collect()
 }
 
 /// The episode seeds of a dataset or evaluation run.
@@ -326,7 +431,55 @@ pub fn collect_dataset(
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::tasks::Task;
     use ec_data::dataset::Dataset;
+
+    #[test]
+    fn task_breakdown_counts_outcomes() {
+        let rec = |task, position, attempts, started_at, done_at, left_at, outcome| TaskRecord {
+            task,
+            position,
+            attempts,
+            started_at,
+            done_at,
+            left_at,
+            outcome,
+        };
+        use TaskOutcome::*;
+        let episodes = vec![
+            vec![
+                rec(Task::Kettle, 0, 1, Some(0), Some(40), Some(45), Completed),
+                rec(Task::Microwave, 1, 2, Some(45), Some(145), Some(150), Completed),
+                rec(Task::LightSwitch, 2, 2, Some(150), None, Some(230), GaveUp),
+                rec(Task::TopBurner, 3, 1, Some(230), None, None, TimeoutInProgress),
+            ],
+            vec![
+                rec(Task::Kettle, 0, 1, Some(0), Some(60), Some(65), Completed),
+                rec(Task::TopBurner, 1, 0, None, Some(30), None, Completed),
+                rec(Task::SlideCabinet, 2, 1, Some(65), None, None, TimeoutInProgress),
+                rec(Task::Microwave, 3, 0, None, None, None, TimeoutNotStarted),
+            ],
+        ];
+        let b = task_breakdown(&episodes, &[280, 280]);
+        assert_eq!(b.len(), 7);
+        let row = |t: Task| &b[t.index()];
+        let k = row(Task::Kettle);
+        assert_eq!((k.requested, k.completed, k.first_attempt), (2, 2, 2));
+        assert_eq!(k.steps_to_complete.map(|m| m.mean), Some(50.0));
+        let m = row(Task::Microwave);
+        assert_eq!(
+            (m.requested, m.completed, m.on_retry, m.failures.timeout_not_started),
+            (2, 1, 1, 1)
+        );
+        assert_eq!(m.completion_rate, 0.5);
+        let t = row(Task::TopBurner);
+        assert_eq!((t.incidental, t.failures.timeout_in_progress), (1, 1));
+        assert_eq!(t.steps_when_failed.map(|m| m.mean), Some(50.0));
+        let l = row(Task::LightSwitch);
+        assert_eq!((l.failures.gave_up, l.steps_when_failed.map(|m| m.mean)), (1, Some(80.0)));
+        assert_eq!(row(Task::BottomBurner).requested, 0);
+        assert!(row(Task::BottomBurner).steps_to_complete.is_none());
+    }
 
     #[test]
     fn collected_dataset_reopens_with_goals_and_variable_lengths() {
