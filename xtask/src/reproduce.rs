@@ -143,13 +143,13 @@ fn sizes(p: Preset) -> Sizes {
             seeds: 1,
             episode_len: None,
             image_res: 64,
-            random_episodes: 100,
+            random_episodes: 60,
             dlp_preset: "cpu",
-            dlp_epochs: 2,
+            dlp_epochs: 1,
             dlp_batch: None,
             demos: 200,
             net: NetPreset::Cpu,
-            train_steps: 3000,
+            train_steps: 600,
             eval_episodes: 96,
             eval_batch: 16,
             ddim: Some(3),
@@ -196,20 +196,21 @@ fn sizes(p: Preset) -> Sizes {
     }
 }
 
-/// Seconds per unit of work on this 2-core machine (measured with the smoke and quick presets;
-/// estimates only, for the plan and the progress display).
+/// Seconds per unit of work on this 2-core machine, measured while it was shared with other
+/// jobs (smoke preset, the first stages of quick, a cpu-net DLP policy at 121 tokens: 2.3 s per
+/// optimiser step); estimates only, for the plan and the progress display.
 mod rate {
     /// Environment step with rendering of two 64 px views (collection).
-    pub const COLLECT_STEP_IMAGES: f64 = 0.004;
+    pub const COLLECT_STEP_IMAGES: f64 = 0.0015;
     pub const COLLECT_STEP: f64 = 0.001;
     /// One DLP training image (cpu preset, 64 px); the paper preset is ~8× dearer.
     pub const DLP_IMAGE: f64 = 0.1;
     /// One DLP encoding of an image (cpu preset).
     pub const ENCODE_IMAGE: f64 = 0.004;
     /// One policy optimiser step (batch 32 × 2) per token of the window, cpu net.
-    pub const TRAIN_STEP_TOKEN_CPU: f64 = 0.006;
+    pub const TRAIN_STEP_TOKEN_CPU: f64 = 0.019;
     pub const TRAIN_STEP_TOKEN_TINY: f64 = 0.0025;
-    pub const TRAIN_STEP_TOKEN_PAPER: f64 = 0.03;
+    pub const TRAIN_STEP_TOKEN_PAPER: f64 = 0.1;
     /// One MPC environment step per sampler step per token (batch 16).
     pub const EVAL_STEP_TOKEN: f64 = 0.0002;
 }
@@ -465,6 +466,8 @@ fn run_job(st: &Stage, dir: &Path, dirs: &[PathBuf], s: &Sizes) -> Result<Value>
                 epochs: *epochs,
                 batch: *batch,
                 max_minutes: None,
+                warmup_steps: None,
+                noisy_steps: None,
                 out: dir.to_path_buf(),
                 seed: 0,
                 checkpoint_every: 200,
