@@ -46,6 +46,14 @@ pub struct TrainDlpArgs {
     /// Override the preset's batch size.
     #[arg(long)]
     pub batch: Option<usize>,
+    /// Step-based schedule: glimpse-level warm-up for this many optimiser steps (instead of the
+    /// preset's one epoch). Needs --noisy-steps.
+    #[arg(long, requires = "noisy_steps")]
+    pub warmup_steps: Option<usize>,
+    /// Step-based schedule: noisy scales and transparencies for this many steps (≥ the
+    /// warm-up; instead of the preset's two epochs). Needs --warmup-steps.
+    #[arg(long, requires = "warmup_steps")]
+    pub noisy_steps: Option<usize>,
     /// Stop (with a checkpoint) after this many minutes of training; resume later.
     #[arg(long)]
     pub max_minutes: Option<f64>,
@@ -118,6 +126,14 @@ pub fn train_dlp(a: TrainDlpArgs) -> Result<()> {
     let ckpt = a.out.join(CHECKPOINT_DIR);
     let (mut trainer, varmap, model) = if ckpt.join(TRAINER_STATE).exists() {
         let (t, vm, m) = Trainer::load(&ckpt, &dev)?;
+        let asked = (a.warmup_steps, a.noisy_steps);
+        if asked != (None, None) && asked != (t.cfg.warmup_steps, t.cfg.noisy_steps) {
+            bail!(
+                "{} was trained with warm-up/noisy steps {:?}, not {asked:?}: use another --out",
+                ckpt.display(),
+                (t.cfg.warmup_steps, t.cfg.noisy_steps)
+            );
+        }
         println!("resuming {} at epoch {} step {}", ckpt.display(), t.epoch, t.step);
         trim_log(&a.out.join(LOG_FILE), t.step)?;
         (t, vm, m)
@@ -126,6 +142,8 @@ pub fn train_dlp(a: TrainDlpArgs) -> Result<()> {
         if let Some(b) = a.batch {
             cfg.batch = b;
         }
+        cfg.warmup_steps = a.warmup_steps;
+        cfg.noisy_steps = a.noisy_steps;
         cfg.validate().map_err(anyhow::Error::msg)?;
         let (vm, m) = new_model(&cfg, a.seed, &dev)?;
         let t = Trainer::new(&cfg, &vm, a.seed)?;

@@ -71,6 +71,9 @@ pub struct TrainArgs {
     /// Training seed (initialisation and batches; the original's 42 by default).
     #[arg(long)]
     pub seed: Option<u64>,
+    /// Windows per micro-batch (the original's 32; two micro-batches per optimiser step).
+    #[arg(long)]
+    pub batch: Option<usize>,
 }
 
 /// `loss.png` from `log.jsonl`: the weighted loss and the first-action loss, log scale.
@@ -111,6 +114,12 @@ pub fn train(a: TrainArgs) -> Result<()> {
         train_cfg.lr = lr;
     }
     train_cfg.idle_tail = a.idle_tail;
+    if let Some(b) = a.batch {
+        if b == 0 {
+            bail!("--batch must be at least 1");
+        }
+        train_cfg.batch = b;
+    }
     if let Some(seed) = a.seed {
         train_cfg.seed = seed;
     }
@@ -363,10 +372,17 @@ pub fn eval_policy(a: &EvalArgs) -> Result<EvalReport> {
     }
     // GIFs of a ground-truth policy need a renderer of their own.
     let mut gif_renderer = match (&pixels, a.gifs) {
-        (None, g) if g > 0 => Some(crate::pixels::renderer(
-            &ec_render::Camera::paper_views().into_iter().map(|c| c.name).collect::<Vec<_>>(),
-            GT_GIF_RES,
-        )?),
+        (None, g) if g > 0 => {
+            let views: Vec<String> =
+                ec_render::Camera::paper_views().into_iter().map(|c| c.name).collect();
+            match crate::pixels::renderer(&views, GT_GIF_RES) {
+                Ok(r) => Some(r),
+                Err(e) => {
+                    eprintln!("warning: no GIFs ({e:#}); evaluating without them");
+                    None
+                }
+            }
+        }
         _ => None,
     };
     let planner = match &pixels {
@@ -437,6 +453,14 @@ pub fn eval_policy(a: &EvalArgs) -> Result<EvalReport> {
                     let bg = p.backgrounds(&px[..bpv])?;
                     let dec = p.decode_states(&plan[..h * e], &bg)?;
                     imagined = Some((dec, goal_px[..bpv].to_vec()));
+                    // The strip must show the plan whose first action is executed.
+                    let reference = policy.act(&states, &goals, seed)?;
+                    if reference != act {
+                        bail!(
+                            "pixels::Planner sampled other actions than Policy::act for the same \
+                             inputs and seed: the imagination strip would not show the executed plan"
+                        );
+                    }
                     act
                 }
                 _ => policy.act(&states, &goals, seed)?,
@@ -664,6 +688,8 @@ mod tests {
             epochs: 1,
             batch: Some(4),
             max_minutes: None,
+            warmup_steps: None,
+            noisy_steps: None,
             out: dlp_dir.clone(),
             seed: 0,
             checkpoint_every: 100,

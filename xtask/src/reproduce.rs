@@ -10,7 +10,7 @@
 //! stage that fails stops the run with its error.
 
 use crate::collect::{EnvArgs, EnvName};
-use crate::policy::{EvalArgs, EvalReport, Input, NetPreset, TrainArgs};
+use crate::policy::{EvalArgs, EvalReport, NetPreset, TrainArgs};
 use anyhow::{Context, Result, bail};
 use clap::{Args, ValueEnum};
 use ec_data::atomic::write_atomic;
@@ -431,6 +431,31 @@ fn link_dataset(src: &Path, dst: &Path) -> Result<()> {
     Ok(())
 }
 
+fn strs(v: &[&str]) -> Vec<String> {
+    v.iter().map(|s| s.to_string()).collect()
+}
+
+/// The arguments of an xtask verb from its command line, so a stage runs exactly what the
+/// printed command would (and options added to the verb later take their defaults).
+fn verb_args<T: clap::Args + clap::FromArgMatches>(verb: &str, argv: &[String]) -> Result<T> {
+    let cmd = T::augment_args(clap::Command::new("xtask").no_binary_name(true));
+    let m = cmd.try_get_matches_from(argv).with_context(|| format!("arguments of {verb}"))?;
+    Ok(T::from_arg_matches(&m)?)
+}
+
+fn command(verb: &str, argv: &[String]) -> String {
+    format!("cargo xtask {verb} {}", argv.join(" "))
+}
+
+fn net_name(n: NetPreset) -> &'static str {
+    match n {
+        NetPreset::Cpu => "cpu",
+        NetPreset::Paper => "paper",
+        NetPreset::PaperLarge => "paper-large",
+        NetPreset::Tiny => "tiny",
+    }
+}
+
 /// Runs one stage's job in `dir`; returns its result for `stage.json`.
 fn run_job(st: &Stage, dir: &Path, dirs: &[PathBuf], s: &Sizes) -> Result<Value> {
     let collect = |cfg: &PushEnvConfig, kind: PolicyKind, eps: usize, res: Option<usize>| {
@@ -460,53 +485,64 @@ fn run_job(st: &Stage, dir: &Path, dirs: &[PathBuf], s: &Sizes) -> Result<Value>
         }
         Job::Demos { cfg, episodes, res } => collect(cfg, PolicyKind::Expert, *episodes, *res),
         Job::Dlp { images, preset, epochs, batch } => {
-            crate::dlp::train_dlp(crate::dlp::TrainDlpArgs {
-                data: images.iter().map(|&i| dirs[i].clone()).collect(),
-                preset: (*preset).into(),
-                epochs: *epochs,
-                batch: *batch,
-                max_minutes: None,
-                warmup_steps: None,
-                noisy_steps: None,
-                out: dir.to_path_buf(),
-                seed: 0,
-                checkpoint_every: 200,
-                log_every: 10,
-                val_images: 256,
-            })?;
-            Ok(json!({"model": "last", "loss_png": "loss.png"}))
+            let mut argv = vec!["--data".to_string()];
+            argv.extend(images.iter().map(|&i| dirs[i].display().to_string()));
+            argv.extend(strs(&["--preset", preset, "--epochs", &epochs.to_string()]));
+            if let Some(b) = batch {
+                argv.extend(strs(&["--batch", &b.to_string()]));
+            }
+            argv.extend(strs(&["--out", &dir.display().to_string(), "--seed", "0"]));
+            argv.extend(strs(&["--checkpoint-every", "200", "--log-every", "10"]));
+            argv.extend(strs(&["--val-images", "256"]));
+            crate::dlp::train_dlp(verb_args("train-dlp", &argv)?)?;
+            Ok(
+                json!({"model": "last", "loss_png": "loss.png", "command": command("train-dlp", &argv)}),
+            )
         }
         Job::Encode { demos, dlp } => {
             link_dataset(&dirs[*demos], dir)?;
-            crate::dlp::encode(crate::dlp::EncodeArgs {
-                dlp: dirs[*dlp].join("last"),
-                data: dir.to_path_buf(),
-                out: dir.to_path_buf(),
-                batch: 64,
-            })?;
-            Ok(json!({}))
+            let d = dir.display().to_string();
+            let argv = strs(&[
+                "--dlp",
+                &dirs[*dlp].join("last").display().to_string(),
+                "--data",
+                &d,
+                "--out",
+                &d,
+                "--batch",
+                "64",
+            ]);
+            crate::dlp::encode(verb_args("encode", &argv)?)?;
+            Ok(json!({"command": command("encode", &argv)}))
         }
         Job::Train { data, dlp, method, seed } => {
-            crate::policy::train(TrainArgs {
-                data: dirs[*data].clone(),
-                input: match method {
-                    Method::Dlp => Input::Dlp,
-                    Method::Gt => Input::Gt,
-                },
-                preset: s.net,
-                steps: s.train_steps,
-                out: dir.to_path_buf(),
-                checkpoint_every: (s.train_steps / 10).clamp(1, 1000),
-                log_every: (s.train_steps / 100).clamp(1, 100),
-                lr: None,
-                idle_tail: None,
-                dlp: dlp.map(|d| dirs[d].join("last")),
-                seed: Some(42 + *seed as u64),
-            })?;
+            let mut argv = strs(&[
+                "--data",
+                &dirs[*data].display().to_string(),
+                "--input",
+                method.key(),
+                "--preset",
+                net_name(s.net),
+                "--steps",
+                &s.train_steps.to_string(),
+                "--out",
+                &dir.display().to_string(),
+                "--checkpoint-every",
+                &(s.train_steps / 10).clamp(1, 1000).to_string(),
+                "--log-every",
+                &(s.train_steps / 100).clamp(1, 100).to_string(),
+                "--seed",
+                &(42 + *seed as u64).to_string(),
+            ]);
+            if let Some(d) = dlp {
+                argv.extend(strs(&["--dlp", &dirs[*d].join("last").display().to_string()]));
+            }
+            let t0 = Instant::now();
+            crate::policy::train(verb_args::<TrainArgs>("train", &argv)?)?;
             let log = std::fs::read_to_string(dir.join("log.jsonl")).unwrap_or_default();
             let last = log.lines().last().and_then(|l| serde_json::from_str::<Value>(l).ok());
             Ok(
-                json!({"final_loss": last.as_ref().map(|v| v["loss"].clone()), "loss_png": "loss.png"}),
+                json!({"final_loss": last.as_ref().map(|v| v["loss"].clone()), "loss_png": "loss.png", "command": command("train", &argv), "seconds_this_run": t0.elapsed().as_secs_f64()}),
             )
         }
         Job::Eval { policy, cfg, seed, .. } => {
@@ -528,6 +564,10 @@ fn run_job(st: &Stage, dir: &Path, dirs: &[PathBuf], s: &Sizes) -> Result<Value>
                 out: Some(dir.to_path_buf()),
                 gifs: s.gifs,
             })?;
+            println!(
+                "   {} × {}: success {:.3} over {} episodes",
+                r.env, r.objects, r.summary.success.mean, r.episodes
+            );
             Ok(serde_json::to_value(r)?)
         }
     }
@@ -819,6 +859,18 @@ fn report(
             fmt_secs(r.seconds)
         )?;
     }
+    writeln!(md, "\n### The equivalent commands\n")?;
+    writeln!(
+        md,
+        "Each learning stage called its verb with exactly these arguments (collection and evaluation stages call `collect_dataset` / `eval_policy` with the sizes below).\n"
+    )?;
+    writeln!(md, "```sh")?;
+    for (r, _) in records {
+        if let Some(c) = r.result["command"].as_str() {
+            writeln!(md, "{c}")?;
+        }
+    }
+    writeln!(md, "```")?;
     writeln!(md, "\nSizes of this run: `{}`", serde_json::to_string(s)?)?;
     write_atomic(&out.join(REPORT_FILE), md.as_bytes())?;
     let stages: Vec<Value> = records

@@ -1,5 +1,8 @@
 //! Times a training step (forward + backward) and deterministic encoding at a preset:
-//! `RAYON_NUM_THREADS=2 CANDLE_NUM_THREADS=1 cargo run -p ec-dlp --example dlp_step -- cpu [batch] [iters]`.
+//! `RAYON_NUM_THREADS=2 CANDLE_NUM_THREADS=1 cargo run -p ec-dlp --example dlp_step -- cpu [batch] [iters] [fused|reference]`.
+//!
+//! Like `xtask`, it uses mimalloc without purging (freed tensors are reused, not re-faulted);
+//! `CANDLE_NUM_THREADS=1` keeps candle's own element-wise pool from spinning against rayon's.
 
 use candle_core::{DType, Device, Tensor};
 use candle_nn::VarMap;
@@ -7,7 +10,19 @@ use ec_dlp::{Config, Dlp, Phase, loss::elbo, seeded_var_builder};
 use rand::SeedableRng;
 use std::time::Instant;
 
+#[global_allocator]
+static ALLOCATOR: mimalloc::MiMalloc = mimalloc::MiMalloc;
+
+/// `mi_option_purge_delay` in mimalloc v2's `mi_option_e` (libmimalloc-sys 0.1.49, pinned).
+const MI_OPTION_PURGE_DELAY: libmimalloc_sys::mi_option_t = 15;
+
 fn main() -> candle_core::Result<()> {
+    // SAFETY: first thing in `main`, before any other thread exists.
+    unsafe { libmimalloc_sys::mi_option_set(MI_OPTION_PURGE_DELAY, -1) };
+    if std::env::var_os("CANDLE_NUM_THREADS").is_none() {
+        // SAFETY: as above, no other thread exists yet.
+        unsafe { std::env::set_var("CANDLE_NUM_THREADS", "1") };
+    }
     let args: Vec<String> = std::env::args().collect();
     let mut cfg = Config::preset(args.get(1).map_or("cpu", |s| s.as_str()))
         .map_err(candle_core::Error::msg)?;

@@ -59,6 +59,13 @@ pub struct Config {
     /// Epochs with glimpse-level reconstruction (1) and with noisy scales/alphas (2).
     pub warmup_epochs: usize,
     pub noisy_epochs: usize,
+    /// Step-based schedule: when set, the warm-up lasts this many optimiser steps and the noisy
+    /// phase `noisy_steps` steps, in place of `warmup_epochs` / `noisy_epochs` (for budgets of
+    /// a few epochs, where one epoch of warm-up is a large share of the run). Both or neither.
+    #[serde(default)]
+    pub warmup_steps: Option<usize>,
+    #[serde(default)]
+    pub noisy_steps: Option<usize>,
     /// Noise std on the scale logit during noisy epochs (0.3) and on alphas (0.1).
     pub noisy_scale_std: f64,
     pub noisy_alpha_std: f64,
@@ -100,6 +107,8 @@ impl Config {
             batch: 64,
             warmup_epochs: 1,
             noisy_epochs: 2,
+            warmup_steps: None,
+            noisy_steps: None,
             noisy_scale_std: 0.3,
             noisy_alpha_std: 0.1,
         }
@@ -267,6 +276,16 @@ impl Config {
         if self.batch == 0 {
             return err("batch must be ≥ 1".into());
         }
+        match (self.warmup_steps, self.noisy_steps) {
+            (None, None) => {}
+            (Some(w), Some(n)) if n >= w => {}
+            (Some(w), Some(n)) => {
+                return err(format!(
+                    "noisy_steps ({n}) must be ≥ warmup_steps ({w}): warm-up steps are noisy"
+                ));
+            }
+            _ => return err("warmup_steps and noisy_steps must be set together".into()),
+        }
         if self.noisy_epochs < self.warmup_epochs {
             return err(format!(
                 "noisy_epochs ({}) must be ≥ warmup_epochs ({}): warm-up epochs are noisy",
@@ -311,5 +330,18 @@ mod tests {
         c.glimpse_size = 24;
         assert!(c.validate().expect_err("glimpse").contains("glimpse_size"));
         assert!(Config::preset("gpu").expect_err("preset").contains("known: paper, cpu"));
+        let mut c = Config::cpu();
+        c.warmup_steps = Some(100);
+        assert!(c.validate().expect_err("one of two").contains("together"));
+        c.noisy_steps = Some(50);
+        assert!(c.validate().expect_err("order").contains("noisy_steps"));
+        c.noisy_steps = Some(300);
+        c.validate().expect("step schedule");
+        // Configs written before the step schedule existed still load.
+        let mut v = serde_json::to_value(Config::cpu()).expect("json");
+        let o = v.as_object_mut().expect("object");
+        o.remove("warmup_steps");
+        o.remove("noisy_steps");
+        assert_eq!(serde_json::from_value::<Config>(v).expect("old config"), Config::cpu());
     }
 }

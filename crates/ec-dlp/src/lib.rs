@@ -26,4 +26,5 @@ pub mod train;
 
 pub use config::Config;
 pub use model::{Dlp, Output, Phase};
+pub use nn::Kernels;
 pub use seeded::seeded_var_builder;

@@ -4,10 +4,10 @@
 //! paths: `prior.*`, `attr.*`, `feat.*`, `dec.*`, `bg_enc.*`, `bg_dec.*`.
 
 use crate::config::Config;
-use crate::nn::{Conv, ConvBlock, KeyPointCnn, Mlp, linear, randn_like};
+use crate::nn::{Conv, ConvBlock, Kernels, KeyPointCnn, Mlp, linear, linear_forward, randn_like};
 use crate::sampler::{glimpse, paste};
 use crate::special::beta_rsample;
-use candle_core::{D, DType, Device, Module, Result, Tensor};
+use candle_core::{D, DType, Device, Result, Tensor};
 use candle_nn::{Linear, VarBuilder};
 use rand_chacha::ChaCha8Rng;
 
@@ -22,9 +22,18 @@ pub struct Phase {
 }
 
 impl Phase {
-    /// The phase of an epoch (0-based).
+    /// The phase of an epoch (0-based) under the epoch schedule.
     pub fn of_epoch(cfg: &Config, epoch: usize) -> Self {
         Self { warmup: epoch < cfg.warmup_epochs, noisy: epoch < cfg.noisy_epochs }
+    }
+
+    /// The phase of optimiser step `step` (0-based) in epoch `epoch`: the step schedule if the
+    /// config has one, else the epoch schedule.
+    pub fn of(cfg: &Config, epoch: usize, step: usize) -> Self {
+        match (cfg.warmup_steps, cfg.noisy_steps) {
+            (Some(w), Some(n)) => Self { warmup: step < w, noisy: step < n },
+            _ => Self::of_epoch(cfg, epoch),
+        }
     }
     pub const NORMAL: Self = Self { warmup: false, noisy: false };
 }
@@ -35,24 +44,25 @@ struct GlimpseEncoder {
     cnn: KeyPointCnn,
     proj: Linear,
     backbone: Mlp,
+    kernels: Kernels,
 }
 
 impl GlimpseEncoder {
-    fn new(cfg: &Config, vb: VarBuilder) -> Result<Self> {
+    fn new(cfg: &Config, kn: Kernels, vb: VarBuilder) -> Result<Self> {
         let cnn =
-            KeyPointCnn::new(3, &cfg.particle_channels, cfg.particle_keymap, 3, vb.pp("cnn"))?;
+            KeyPointCnn::new(3, &cfg.particle_channels, cfg.particle_keymap, 3, kn, vb.pp("cnn"))?;
         let flat = cfg.particle_keymap * cfg.particle_heatmap().pow(2);
         let proj = linear(flat, cfg.particle_proj, vb.pp("projection"))?;
         let mut dims = vec![cfg.particle_proj];
         dims.extend(&cfg.particle_hidden);
-        let backbone = Mlp::new(&dims, true, vb.pp("backbone"))?;
-        Ok(Self { cnn, proj, backbone })
+        let backbone = Mlp::new(&dims, true, kn, vb.pp("backbone"))?;
+        Ok(Self { cnn, proj, backbone, kernels: kn })
     }
 
     /// `[N, 3, S, S]` → `[N, hidden]`
     fn forward(&self, g: &Tensor) -> Result<Tensor> {
         let h = self.cnn.forward(g)?.flatten_from(1)?;
-        self.backbone.forward(&self.proj.forward(&h)?)
+        self.backbone.forward(&linear_forward(&self.proj, &h, self.kernels)?)
     }
 }
 
@@ -78,10 +88,10 @@ struct Attrs {
 }
 
 impl AttrEncoder {
-    fn new(cfg: &Config, vb: VarBuilder) -> Result<Self> {
+    fn new(cfg: &Config, kn: Kernels, vb: VarBuilder) -> Result<Self> {
         let h = *cfg.particle_hidden.last().unwrap_or(&cfg.particle_proj);
         Ok(Self {
-            enc: GlimpseEncoder::new(cfg, vb.clone())?,
+            enc: GlimpseEncoder::new(cfg, kn, vb.clone())?,
             // The original calls these x_head / y_head; the first gives coordinate 0 (row).
             y_head: linear(h, 2, vb.pp("x_head"))?,
             x_head: linear(h, 2, vb.pp("y_head"))?,
@@ -99,13 +109,15 @@ impl AttrEncoder {
             let t = t.reshape((b, m, 2 * k))?;
             Ok((t.narrow(2, 0, k)?, t.narrow(2, k, k)?))
         };
-        let yv = self.y_head.forward(&h)?.reshape((b, m, 2))?;
-        let xv = self.x_head.forward(&h)?.reshape((b, m, 2))?;
+        let kn = self.enc.kernels;
+        let head = |l: &Linear| linear_forward(l, &h, kn);
+        let yv = head(&self.y_head)?.reshape((b, m, 2))?;
+        let xv = head(&self.x_head)?.reshape((b, m, 2))?;
         let mu_off = Tensor::cat(&[yv.narrow(2, 0, 1)?, xv.narrow(2, 0, 1)?], 2)?.tanh()?;
         let lv_off = Tensor::cat(&[yv.narrow(2, 1, 1)?, xv.narrow(2, 1, 1)?], 2)?;
-        let (mu_s, lv_s) = split(self.scale_head.forward(&h)?, 2)?;
-        let (log_a, log_b) = split(self.obj_on_head.forward(&h)?, 1)?;
-        let (mu_d, lv_d) = split(self.depth_head.forward(&h)?, 1)?;
+        let (mu_s, lv_s) = split(head(&self.scale_head)?, 2)?;
+        let (log_a, log_b) = split(head(&self.obj_on_head)?, 1)?;
+        let (mu_d, lv_d) = split(head(&self.depth_head)?, 1)?;
         Ok(Attrs { mu_off, lv_off, mu_s, lv_s, log_a, log_b, mu_d, lv_d })
     }
 }
@@ -119,21 +131,32 @@ struct ObjectDecoder {
 }
 
 impl ObjectDecoder {
-    fn new(cfg: &Config, vb: VarBuilder) -> Result<Self> {
+    fn new(cfg: &Config, kn: Kernels, vb: VarBuilder) -> Result<Self> {
         let fc = Mlp::new(
             &[cfg.features_dim, cfg.decoder_fc, cfg.decoder_in_ch * 64],
             true,
+            kn,
             vb.pp("fc"),
         )?;
         let [c0, c1] = cfg.decoder_channels;
         let mut blocks = Vec::new();
         let mut prev = cfg.decoder_in_ch;
         for i in 0..cfg.decoder_ups() {
-            blocks.push(ConvBlock::new(prev, c0, 3, 1, 1, true, true, vb.pp(format!("up{i}")))?);
+            blocks.push(ConvBlock::new(
+                prev,
+                c0,
+                3,
+                1,
+                1,
+                true,
+                true,
+                kn,
+                vb.pp(format!("up{i}")),
+            )?);
             prev = c0;
         }
-        blocks.push(ConvBlock::new(prev, c1, 3, 1, 1, true, false, vb.pp("conv_out"))?);
-        let final_conv = Conv::new(c1, 4, 1, 1, 0, true, vb.pp("final_conv"))?;
+        blocks.push(ConvBlock::new(prev, c1, 3, 1, 1, true, false, kn, vb.pp("conv_out"))?);
+        let final_conv = Conv::new(c1, 4, 1, 1, 0, true, kn, vb.pp("final_conv"))?;
         Ok(Self { fc, in_ch: cfg.decoder_in_ch, blocks, final_conv })
     }
 
@@ -161,12 +184,12 @@ struct BgDecoder {
 }
 
 impl BgDecoder {
-    fn new(cfg: &Config, vb: VarBuilder) -> Result<Self> {
+    fn new(cfg: &Config, kn: Kernels, vb: VarBuilder) -> Result<Self> {
         let map_ch = cfg.bg_map_ch();
         let mut dims = vec![cfg.bg_features_dim];
         dims.extend(&cfg.bg_fc);
         dims.push(map_ch * 64);
-        let fc = Mlp::new(&dims, true, vb.pp("fc"))?;
+        let fc = Mlp::new(&dims, true, kn, vb.pp("fc"))?;
         let mut blocks = Vec::new();
         // FCToCNN: 8×8 → image/4.
         let ups = (cfg.image_size / 4 / 8).trailing_zeros() as usize;
@@ -179,13 +202,14 @@ impl BgDecoder {
                 1,
                 true,
                 true,
+                kn,
                 vb.pp(format!("fc_up{i}")),
             )?);
         }
         // CNNDecoder: depth_up (no norm, ×2), then c2→c1 (×2), c1→c0.
         let ch = &cfg.bg_channels;
         let top = ch[ch.len() - 1];
-        blocks.push(ConvBlock::new(map_ch, top, 3, 1, 1, false, true, vb.pp("depth_up"))?);
+        blocks.push(ConvBlock::new(map_ch, top, 3, 1, 1, false, true, kn, vb.pp("depth_up"))?);
         for i in (1..ch.len()).rev() {
             blocks.push(ConvBlock::new(
                 ch[i],
@@ -195,10 +219,11 @@ impl BgDecoder {
                 1,
                 true,
                 i > 1,
+                kn,
                 vb.pp(format!("dec{i}")),
             )?);
         }
-        let final_conv = Conv::new(ch[0], 3, 1, 1, 0, true, vb.pp("final_conv"))?;
+        let final_conv = Conv::new(ch[0], 3, 1, 1, 0, true, kn, vb.pp("final_conv"))?;
         Ok(Self { fc, map_ch, blocks, final_conv })
     }
 
@@ -251,6 +276,8 @@ pub struct Output {
 /// The model.
 pub struct Dlp {
     pub cfg: Config,
+    /// Fused CPU kernels or the composed reference ops (fixed at construction).
+    pub kernels: Kernels,
     prior: KeyPointCnn,
     attr: AttrEncoder,
     feat: GlimpseEncoder,
@@ -266,24 +293,31 @@ fn logit(p: f64) -> f64 {
 }
 
 impl Dlp {
-    /// Builds the model (validating the config) with parameters from `vb`.
+    /// Builds the model (validating the config) with parameters from `vb`, on the fused
+    /// kernels.
     pub fn new(cfg: &Config, vb: VarBuilder) -> Result<Self> {
+        Self::with_kernels(cfg, vb, Kernels::Fused)
+    }
+
+    /// Builds the model on the given kernels (the parameters do not depend on the choice).
+    pub fn with_kernels(cfg: &Config, vb: VarBuilder, kn: Kernels) -> Result<Self> {
         cfg.validate().map_err(candle_core::Error::msg)?;
-        let prior = KeyPointCnn::new(3, &cfg.prior_channels, 1, 3, vb.pp("prior"))?;
-        let attr = AttrEncoder::new(cfg, vb.pp("attr"))?;
-        let feat = GlimpseEncoder::new(cfg, vb.pp("feat"))?;
+        let prior = KeyPointCnn::new(3, &cfg.prior_channels, 1, 3, kn, vb.pp("prior"))?;
+        let attr = AttrEncoder::new(cfg, kn, vb.pp("attr"))?;
+        let feat = GlimpseEncoder::new(cfg, kn, vb.pp("feat"))?;
         let h = *cfg.particle_hidden.last().unwrap_or(&cfg.particle_proj);
         let features_head = linear(h, 2 * cfg.features_dim, vb.pp("feat").pp("features_head"))?;
-        let dec = ObjectDecoder::new(cfg, vb.pp("dec"))?;
+        let dec = ObjectDecoder::new(cfg, kn, vb.pp("dec"))?;
         let vbe = vb.pp("bg_enc");
-        let bg_cnn = KeyPointCnn::new(3, &cfg.bg_channels, cfg.n_kp_enc, 7, vbe.pp("cnn"))?;
+        let bg_cnn = KeyPointCnn::new(3, &cfg.bg_channels, cfg.n_kp_enc, 7, kn, vbe.pp("cnn"))?;
         let mut dims = vec![cfg.n_kp_enc * cfg.bg_heatmap().pow(2)];
         dims.extend(&cfg.bg_hidden);
         dims.push(2 * cfg.bg_features_dim);
-        let bg_mlp = Mlp::new(&dims, false, vbe.pp("mlp"))?;
-        let bg_dec = BgDecoder::new(cfg, vb.pp("bg_dec"))?;
+        let bg_mlp = Mlp::new(&dims, false, kn, vbe.pp("mlp"))?;
+        let bg_dec = BgDecoder::new(cfg, kn, vb.pp("bg_dec"))?;
         Ok(Self {
             cfg: cfg.clone(),
+            kernels: kn,
             prior,
             attr,
             feat,
@@ -442,7 +476,7 @@ impl Dlp {
         let (b, m, c, s, _) = g.dims5()?;
         let h = self.feat.forward(&g.reshape((b * m, c, s, s))?)?;
         let n = self.cfg.features_dim;
-        let o = self.features_head.forward(&h)?.reshape((b, m, 2 * n))?;
+        let o = linear_forward(&self.features_head, &h, self.kernels)?.reshape((b, m, 2 * n))?;
         Ok((o.narrow(2, 0, n)?, o.narrow(2, n, n)?, g))
     }
 

@@ -1,13 +1,36 @@
 //! DLP's building blocks (dlp-spec §3): `ConvBlock` (replicate pad, conv, GroupNorm, ReLU,
 //! ×2 bilinear upsampling *after* the activation), `KeyPointCNNOriginal`, ReLU MLPs, and the
 //! original initialisation (§11: conv N(0, 0.01²) with zero bias, GroupNorm 1/0, Linear
-//! PyTorch default U(±1/√fan_in)). Every op here has a candle backward (GroupNorm is
-//! candle-nn's, which is built from differentiable ops; upsampling is our sampler).
+//! PyTorch default U(±1/√fan_in)). Every op here has a backward.
+//!
+//! Two implementations of the same maths, chosen per model with [`Kernels`]: the fused CPU
+//! kernels of `ec-kernels` (im2col + SGEMM convolution, replicate padding, GroupNorm + ReLU,
+//! linear layers), and the composed candle ops they are checked against (candle's conv2d with
+//! [`conv2d`]'s backward, `pad_with_same`, candle-nn's GroupNorm and Linear).
 
 use crate::sampler::upsample2x;
 use candle_core::{CpuStorage, CustomOp2, DType, Layout, Module, Result, Shape, Tensor, bail};
 use candle_nn::{GroupNorm, Init, Linear, VarBuilder};
 use rand::Rng;
+
+/// Which implementation of the convolutions, normalisations and linear layers runs.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum Kernels {
+    /// The fused kernels of `ec-kernels` where they apply (f32 on the CPU), the composed ops
+    /// elsewhere.
+    #[default]
+    Fused,
+    /// Only ops composed from candle primitives: the reference the fused path is checked
+    /// against.
+    Reference,
+}
+
+impl Kernels {
+    /// Whether the fused kernels run on `x`.
+    pub fn fused_for(self, x: &Tensor) -> bool {
+        self == Kernels::Fused && ec_kernels::supported(x)
+    }
+}
 
 /// A 2-D convolution with replicate padding done outside the conv.
 pub struct Conv {
@@ -15,9 +38,11 @@ pub struct Conv {
     b: Option<Tensor>,
     stride: usize,
     pad: usize,
+    kernels: Kernels,
 }
 
 impl Conv {
+    #[allow(clippy::too_many_arguments)]
     pub fn new(
         c_in: usize,
         c_out: usize,
@@ -25,6 +50,7 @@ impl Conv {
         stride: usize,
         pad: usize,
         bias: bool,
+        kernels: Kernels,
         vb: VarBuilder,
     ) -> Result<Self> {
         let w = vb.get_with_hints(
@@ -33,10 +59,14 @@ impl Conv {
             Init::Randn { mean: 0.0, stdev: 0.01 },
         )?;
         let b = if bias { Some(vb.get_with_hints(c_out, "bias", Init::Const(0.0))?) } else { None };
-        Ok(Self { w, b, stride, pad })
+        Ok(Self { w, b, stride, pad, kernels })
     }
 
     pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        if self.kernels.fused_for(x) {
+            let x = ec_kernels::pad_replicate(x, self.pad)?;
+            return ec_kernels::conv2d(&x, &self.w, self.b.as_ref(), self.stride, 0);
+        }
         let x = if self.pad > 0 {
             x.pad_with_same(2, self.pad, self.pad)?.pad_with_same(3, self.pad, self.pad)?
         } else {
@@ -146,8 +176,10 @@ pub fn conv2d(x: &Tensor, w: &Tensor, stride: usize) -> Result<Tensor> {
 /// ConvBlock(c_in, c_out, k, stride, pad, upsample, bias=False, activation=True, batchnorm).
 pub struct ConvBlock {
     conv: Conv,
-    norm: Option<GroupNorm>,
+    /// candle-nn's GroupNorm and its parameters and group count (for the fused kernel).
+    norm: Option<(GroupNorm, Tensor, Tensor, usize)>,
     up: bool,
+    kernels: Kernels,
 }
 
 impl ConvBlock {
@@ -160,27 +192,31 @@ impl ConvBlock {
         pad: usize,
         norm: bool,
         up: bool,
+        kernels: Kernels,
         vb: VarBuilder,
     ) -> Result<Self> {
-        let conv = Conv::new(c_in, c_out, k, stride, pad, false, vb.pp("conv"))?;
+        let conv = Conv::new(c_in, c_out, k, stride, pad, false, kernels, vb.pp("conv"))?;
         let norm = if norm {
             let groups = if c_out.is_multiple_of(4) { 4 } else { 5 };
             let vbn = vb.pp("norm");
             let w = vbn.get_with_hints(c_out, "weight", Init::Const(1.0))?;
             let b = vbn.get_with_hints(c_out, "bias", Init::Const(0.0))?;
-            Some(GroupNorm::new(w, b, c_out, groups, 1e-4)?)
+            Some((GroupNorm::new(w.clone(), b.clone(), c_out, groups, 1e-4)?, w, b, groups))
         } else {
             None
         };
-        Ok(Self { conv, norm, up })
+        Ok(Self { conv, norm, up, kernels })
     }
 
     pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
-        let mut y = self.conv.forward(x)?;
-        if let Some(n) = &self.norm {
-            y = n.forward(&y)?;
-        }
-        y = y.relu()?;
+        let y = self.conv.forward(x)?;
+        let y = match &self.norm {
+            Some((_, w, b, groups)) if self.kernels.fused_for(&y) => {
+                ec_kernels::group_norm(&y, w, b, *groups, 1e-4, true)?
+            }
+            Some((n, ..)) => n.forward(&y)?.relu()?,
+            None => y.relu()?,
+        };
         if self.up { upsample2x(&y) } else { Ok(y) }
     }
 }
@@ -198,12 +234,14 @@ impl KeyPointCnn {
         channels: &[usize],
         n_kp: usize,
         k0: usize,
+        kernels: Kernels,
         vb: VarBuilder,
     ) -> Result<Self> {
         let c0 = channels[0];
+        let kn = kernels;
         let mut blocks = vec![
-            ConvBlock::new(c_in, c0, k0, 1, k0 / 2, true, false, vb.pp("in_block_1"))?,
-            ConvBlock::new(c0, c0, 3, 1, 1, true, false, vb.pp("in_block_2"))?,
+            ConvBlock::new(c_in, c0, k0, 1, k0 / 2, true, false, kn, vb.pp("in_block_1"))?,
+            ConvBlock::new(c0, c0, 3, 1, 1, true, false, kn, vb.pp("in_block_2"))?,
         ];
         let mut prev = c0;
         for (i, &c) in channels.iter().enumerate().skip(1) {
@@ -215,6 +253,7 @@ impl KeyPointCnn {
                 1,
                 true,
                 false,
+                kn,
                 vb.pp(format!("stage{i}_down")),
             )?);
             blocks.push(ConvBlock::new(
@@ -225,11 +264,12 @@ impl KeyPointCnn {
                 1,
                 true,
                 false,
+                kn,
                 vb.pp(format!("stage{i}_conv")),
             )?);
             prev = c;
         }
-        let keymap = Conv::new(prev, n_kp, 1, 1, 0, true, vb.pp("keymap"))?;
+        let keymap = Conv::new(prev, n_kp, 1, 1, 0, true, kn, vb.pp("keymap"))?;
         Ok(Self { blocks, keymap })
     }
 
@@ -257,23 +297,29 @@ pub fn linear(d_in: usize, d_out: usize, vb: VarBuilder) -> Result<Linear> {
 pub struct Mlp {
     layers: Vec<Linear>,
     relu_last: bool,
+    kernels: Kernels,
+}
+
+/// A linear layer on `[N, I]`, fused or candle-nn's.
+pub fn linear_forward(l: &Linear, x: &Tensor, kernels: Kernels) -> Result<Tensor> {
+    if kernels.fused_for(x) { ec_kernels::linear(x, l.weight(), l.bias()) } else { l.forward(x) }
 }
 
 impl Mlp {
-    pub fn new(dims: &[usize], relu_last: bool, vb: VarBuilder) -> Result<Self> {
+    pub fn new(dims: &[usize], relu_last: bool, kernels: Kernels, vb: VarBuilder) -> Result<Self> {
         let layers = dims
             .windows(2)
             .enumerate()
             .map(|(i, d)| linear(d[0], d[1], vb.pp(i.to_string())))
             .collect::<Result<Vec<_>>>()?;
-        Ok(Self { layers, relu_last })
+        Ok(Self { layers, relu_last, kernels })
     }
 
     pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
         let mut y = x.clone();
         let n = self.layers.len();
         for (i, l) in self.layers.iter().enumerate() {
-            y = l.forward(&y)?;
+            y = linear_forward(l, &y, self.kernels)?;
             if i + 1 < n || self.relu_last {
                 y = y.relu()?;
             }

@@ -11,6 +11,7 @@ use crate::config::Config;
 use crate::data::ImageSet;
 use crate::loss::{LossValues, elbo, psnr};
 use crate::model::{Dlp, Phase};
+use crate::nn::Kernels;
 use crate::seeded::seeded_var_builder;
 use candle_core::{DType, Device, Result, Tensor, Var};
 use candle_nn::VarMap;
@@ -42,10 +43,20 @@ fn sorted_vars(varmap: &VarMap) -> (Vec<String>, Vec<Var>) {
     named.into_iter().unzip()
 }
 
-/// A freshly initialised model (seeded) and its parameters.
+/// A freshly initialised model (seeded) and its parameters, on the fused kernels.
 pub fn new_model(cfg: &Config, seed: u64, dev: &Device) -> Result<(VarMap, Dlp)> {
+    new_model_with(cfg, seed, dev, Kernels::Fused)
+}
+
+/// [`new_model`] on the given kernels (the same parameters either way).
+pub fn new_model_with(
+    cfg: &Config,
+    seed: u64,
+    dev: &Device,
+    kernels: Kernels,
+) -> Result<(VarMap, Dlp)> {
     let vm = VarMap::new();
-    let model = Dlp::new(cfg, seeded_var_builder(&vm, seed, DType::F32, dev))?;
+    let model = Dlp::with_kernels(cfg, seeded_var_builder(&vm, seed, DType::F32, dev), kernels)?;
     Ok((vm, model))
 }
 
@@ -182,9 +193,9 @@ impl Trainer {
         self.cfg.lr * self.cfg.lr_gamma.powi(self.epoch as i32)
     }
 
-    /// Phase of the current epoch.
+    /// Phase of the next optimiser step.
     pub fn phase(&self) -> Phase {
-        Phase::of_epoch(&self.cfg, self.epoch)
+        Phase::of(&self.cfg, self.epoch, self.step)
     }
 
     /// Optimiser steps per epoch on `n_train` images (drop last).
@@ -228,6 +239,12 @@ impl Trainer {
             // Gradients computed by ops on tracked tensors carry their op graph: without the
             // detach the Adam moments would keep every step's graph alive (an OOM kill at 16 GB).
             let g = &g.detach();
+            if model.kernels.fused_for(var.as_tensor()) {
+                // In place, one pass each for m, v and the parameter; the same arithmetic.
+                let s = ec_kernels::AdamStep { lr, beta1: b1, beta2: b2, eps, t: self.adam_t };
+                ec_kernels::adam_step(var.as_tensor(), &self.m[k], &self.v[k], g, s)?;
+                continue;
+            }
             let m = ((&self.m[k] * b1)? + (g * (1.0 - b1))?)?;
             let v = ((&self.v[k] * b2)? + (g.sqr()? * (1.0 - b2))?)?;
             let update = ((&m / bc1)? / ((&v / bc2)?.sqrt()? + eps)?)?;
@@ -341,7 +358,8 @@ impl Trainer {
                         format!("'{key}' has shape {:?}, expected {:?}", v.shape(), slot.shape()),
                     ));
                 }
-                *slot = v.clone();
+                // A copy: the in-place Adam must own its moments' storage.
+                *slot = v.copy()?;
             }
         }
         if st.rng_seed.len() != 64 {
@@ -495,7 +513,9 @@ mod tests {
         let (vm, model) = new_model(&cfg, 2, &dev)?;
         let mut t = Trainer::new(&cfg, &vm, 7)?;
         let before = t.validate(&model, &set, 8, &dev)?;
-        run(&mut t, &model, &set, 500)?;
+        // 800 steps: runs agree to float rounding for ~20 steps, then follow their own noisy
+        // paths (fused and reference runs alike); at 500 steps some seeds are still at 0.7×.
+        run(&mut t, &model, &set, 800)?;
         let after = t.validate(&model, &set, 8, &dev)?;
         assert!(
             after.val_rec < 0.5 * before.val_rec,
@@ -529,6 +549,69 @@ mod tests {
         assert_eq!((t2.step, t2.epoch, t2.step_in_epoch), (3, 1, 1));
         resumed.extend(run(&mut t2, &model2, &set, 2)?);
         assert_eq!(full, resumed);
+        Ok(())
+    }
+
+    /// A seeded run on the fused kernels gives the losses of the composed reference ops, through
+    /// the warm-up, noisy and normal phases (step schedule).
+    #[test]
+    fn fused_kernels_train_like_the_reference_ops() -> Result<()> {
+        let mut cfg = tiny();
+        cfg.warmup_steps = Some(2);
+        cfg.noisy_steps = Some(4);
+        let dev = Device::Cpu;
+        let set = squares(8, 32, 6);
+        let mut losses = Vec::new();
+        for kn in [Kernels::Fused, Kernels::Reference] {
+            let (vm, model) = new_model_with(&cfg, 5, &dev, kn)?;
+            assert_eq!(model.kernels, kn);
+            let mut t = Trainer::new(&cfg, &vm, 13)?;
+            losses.push(run(&mut t, &model, &set, 7)?);
+        }
+        let (fused, reference) = (&losses[0], &losses[1]);
+        for (k, (a, b)) in fused.iter().zip(reference).enumerate() {
+            assert!(
+                (a - b).abs() <= 1e-4 * (1.0 + b.abs()),
+                "step {k}: fused {a} vs reference {b}"
+            );
+        }
+        assert!(reference[6] < reference[0], "training lowers the loss: {reference:?}");
+        // Two implementations, not one: one forward pass agrees to rounding, but not bit for bit.
+        let x = set.batch(&[0, 1, 2, 3], &dev)?;
+        let mut recs = Vec::new();
+        for kn in [Kernels::Fused, Kernels::Reference] {
+            let (_vm, model) = new_model_with(&cfg, 5, &dev, kn)?;
+            recs.push(model.forward(&x, Phase::NORMAL, None)?.rec);
+        }
+        let d = (&recs[0] - &recs[1])?.abs()?.max_all()?.to_scalar::<f32>()?;
+        assert!(d > 0.0 && d < 1e-5, "max |rec fused − rec reference| = {d}");
+        Ok(())
+    }
+
+    #[test]
+    fn the_step_schedule_sets_the_phases() -> Result<()> {
+        let mut cfg = tiny();
+        cfg.warmup_epochs = 5;
+        cfg.noisy_epochs = 5;
+        let (vm, _model) = new_model(&cfg, 0, &Device::Cpu)?;
+        let mut t = Trainer::new(&cfg, &vm, 0)?;
+        assert_eq!(t.phase(), Phase { warmup: true, noisy: true }, "epoch schedule");
+        cfg.warmup_steps = Some(3);
+        cfg.noisy_steps = Some(5);
+        t.cfg = cfg;
+        let phases: Vec<Phase> = [0, 2, 3, 4, 5, 100]
+            .iter()
+            .map(|&s| {
+                t.step = s;
+                t.phase()
+            })
+            .collect();
+        let (w, n, p) = (
+            Phase { warmup: true, noisy: true },
+            Phase { warmup: false, noisy: true },
+            Phase::NORMAL,
+        );
+        assert_eq!(phases, [w, w, n, n, p, p]);
         Ok(())
     }
 
