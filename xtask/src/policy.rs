@@ -569,6 +569,7 @@ mod tests {
             idle_tail: None,
             dlp: None,
             seed: None,
+            batch: None,
         }
     }
 
