@@ -6,7 +6,7 @@
 
 use candle_core::{DType, Device, Tensor};
 use candle_nn::VarMap;
-use ec_dlp::{Config, Dlp, Phase, loss::elbo, seeded_var_builder};
+use ec_dlp::{Config, Dlp, Kernels, Phase, loss::elbo, seeded_var_builder};
 use rand::SeedableRng;
 use std::time::Instant;
 
@@ -31,11 +31,17 @@ fn main() -> candle_core::Result<()> {
     }
     let iters: usize =
         args.get(3).map_or(Ok(4), |s| s.parse()).map_err(candle_core::Error::wrap)?;
+    let kernels = match args.get(4).map(|s| s.as_str()) {
+        None | Some("fused") => Kernels::Fused,
+        Some("reference") => Kernels::Reference,
+        Some(k) => candle_core::bail!("kernels must be fused or reference, got {k}"),
+    };
     let dev = Device::Cpu;
     let vm = VarMap::new();
-    let model = Dlp::new(&cfg, seeded_var_builder(&vm, 0, DType::F32, &dev))?;
+    let model = Dlp::with_kernels(&cfg, seeded_var_builder(&vm, 0, DType::F32, &dev), kernels)?;
     let n: usize = vm.all_vars().iter().map(|v| v.elem_count()).sum();
-    println!("params {n}");
+    println!("params {n}, {kernels:?} kernels");
+    let cpu0 = cpu_seconds();
     let r = cfg.image_size;
     let x = Tensor::rand(0f32, 1.0, (cfg.batch, 3, r, r), &dev)?;
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(0);
@@ -59,6 +65,11 @@ fn main() -> candle_core::Result<()> {
             }
         }
     }
+    let steps = 2 * iters;
+    println!(
+        "process CPU time per step (all threads, mean over all {steps} steps): {:.0} ms",
+        (cpu_seconds() - cpu0) * 1e3 / steps as f64
+    );
     let t0 = Instant::now();
     let reps = 3;
     for _ in 0..reps {
@@ -67,4 +78,25 @@ fn main() -> candle_core::Result<()> {
     let dt = t0.elapsed().as_secs_f64();
     println!("encode: {:.1} images/s", (reps * cfg.batch) as f64 / dt);
     Ok(())
+}
+
+/// CPU time of the whole process (all threads), in seconds: comparable across runs when other
+/// processes load the machine.
+fn cpu_seconds() -> f64 {
+    let mut ts = Timespec { tv_sec: 0, tv_nsec: 0 };
+    // SAFETY: a valid clock id and a pointer to a timespec-shaped struct.
+    unsafe { clock_gettime(CLOCK_PROCESS_CPUTIME_ID, &mut ts) };
+    ts.tv_sec as f64 + ts.tv_nsec as f64 * 1e-9
+}
+
+#[repr(C)]
+struct Timespec {
+    tv_sec: i64,
+    tv_nsec: i64,
+}
+
+const CLOCK_PROCESS_CPUTIME_ID: i32 = 2;
+
+unsafe extern "C" {
+    fn clock_gettime(clk: i32, ts: *mut Timespec) -> i32;
 }
