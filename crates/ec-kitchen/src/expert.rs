@@ -417,10 +417,10 @@ impl Expert {
         // The open sliding door hangs in front of the top-left burner at the height of the
         // hand carrying the kettle (it blocked every such carry), so the kettle goes first.
         let pos = |t: Task| order.iter().position(|&x| x == t);
-        if let (Some(k), Some(sl)) = (pos(Task::Kettle), pos(Task::SlideCabinet)) {
-            if sl < k {
-                order.swap(sl, k);
-            }
+        if let (Some(k), Some(sl)) = (pos(Task::Kettle), pos(Task::SlideCabinet))
+            && sl < k
+        {
+            order.swap(sl, k);
         }
         let ik = IkOptions {
             max_iters: 30,

@@ -292,10 +292,10 @@ pub fn task_breakdown(episodes: &[Vec<TaskRecord>], episode_lens: &[usize]) -> V
                         TaskOutcome::TimeoutInProgress => b.failures.timeout_in_progress += 1,
                         TaskOutcome::TimeoutNotStarted => b.failures.timeout_not_started += 1,
                     }
-                    if r.outcome != TaskOutcome::Completed {
-                        if let Some(s) = r.started_at {
-                            failed.push(r.left_at.unwrap_or(len).saturating_sub(s) as f64);
-                        }
+                    if r.outcome != TaskOutcome::Completed
+                        && let Some(s) = r.started_at
+                    {
+                        failed.push(r.left_at.unwrap_or(len).saturating_sub(s) as f64);
                     }
                 }
             }
