@@ -375,7 +375,9 @@ fn build_plan(s: &Sizes) -> Vec<Stage> {
 }
 
 fn fmt_secs(s: f64) -> String {
-    if s < 90.0 {
+    if s < 0.5 {
+        "0 s".into()
+    } else if s < 90.0 {
         format!("{s:.0} s")
     } else if s < 5400.0 {
         format!("{:.1} min", s / 60.0)
