@@ -147,9 +147,9 @@ fn sizes(p: Preset) -> Sizes {
             dlp_preset: "cpu",
             dlp_epochs: 1,
             dlp_batch: None,
-            demos: 200,
+            demos: 150,
             net: NetPreset::Cpu,
-            train_steps: 600,
+            train_steps: 500,
             eval_episodes: 96,
             eval_batch: 16,
             ddim: Some(3),
@@ -206,7 +206,7 @@ mod rate {
     /// One DLP training image (cpu preset, 64 px); the paper preset is ~8× dearer.
     pub const DLP_IMAGE: f64 = 0.1;
     /// One DLP encoding of an image (cpu preset).
-    pub const ENCODE_IMAGE: f64 = 0.004;
+    pub const ENCODE_IMAGE: f64 = 0.025;
     /// One policy optimiser step (batch 32 × 2) per token of the window, cpu net.
     pub const TRAIN_STEP_TOKEN_CPU: f64 = 0.019;
     pub const TRAIN_STEP_TOKEN_TINY: f64 = 0.0025;
