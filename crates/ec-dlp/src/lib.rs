@@ -20,11 +20,10 @@ pub mod loss;
 pub mod model;
 pub mod nn;
 pub mod sampler;
-pub mod seeded;
 pub mod special;
 pub mod train;
 
 pub use config::Config;
+pub use ec_kernels::seeded_var_builder;
 pub use model::{Dlp, Output, Phase};
 pub use nn::Kernels;
-pub use seeded::seeded_var_builder;

@@ -618,7 +618,7 @@ fn beta_params(log_a: &Tensor, log_b: &Tensor) -> Result<(Tensor, Tensor)> {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::seeded::seeded_var_builder;
+    use crate::seeded_var_builder;
     use candle_nn::VarMap;
     use rand::SeedableRng;
 

@@ -12,7 +12,7 @@ use crate::data::ImageSet;
 use crate::loss::{LossValues, elbo, psnr};
 use crate::model::{Dlp, Phase};
 use crate::nn::Kernels;
-use crate::seeded::seeded_var_builder;
+use crate::seeded_var_builder;
 use candle_core::{DType, Device, Result, Tensor, Var};
 use candle_nn::VarMap;
 use ec_data::atomic::{temp_path, write_atomic};

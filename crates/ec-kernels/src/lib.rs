@@ -7,6 +7,9 @@
 //! each way. Every kernel has a `*_reference` twin composed from candle ops; the tests hold the
 //! values and gradients of the two together.
 //!
+//! [`seeded_var_builder`] (reproducible initialisation, candle's CPU RNG cannot be seeded) lives
+//! here too: the denoiser and DLP both build on it.
+//!
 //! All kernels take f32 tensors on the CPU; [`supported`] says whether a tensor qualifies (the
 //! callers fall back to the reference ops otherwise, e.g. for f64 checks or a GPU device).
 
@@ -20,6 +23,7 @@ mod math;
 mod norm;
 mod pad;
 mod pointwise;
+mod seeded;
 mod sgemm;
 #[cfg(test)]
 mod test_util;
@@ -32,6 +36,7 @@ pub use linear::{linear, linear_reference};
 pub use norm::{ln_modulate, ln_modulate_reference};
 pub use pad::{pad_replicate, pad_replicate_reference};
 pub use pointwise::{bias_gelu, bias_gelu_reference, gated_residual, gated_residual_reference};
+pub use seeded::seeded_var_builder;
 
 /// Whether the fused kernels can run on `t` (f32 on the CPU).
 pub fn supported(t: &candle_core::Tensor) -> bool {

@@ -26,10 +26,9 @@
 pub mod config;
 mod denoiser;
 mod layers;
-mod seeded;
 mod transformer;
 
 pub use config::{Config, ConfigError};
 pub use denoiser::{Denoiser, num_parameters, sinusoidal_embedding, view_encoding_names};
+pub use ec_kernels::seeded_var_builder;
 pub use layers::Kernels;
-pub use seeded::seeded_var_builder;
