@@ -229,15 +229,20 @@ fn backward(
     let inner = g.b < rayon::current_num_threads();
     let mut dx = vec![0f32; g.b * g.x_len()];
     let dx_ptr = SendPtr::new(&mut dx);
-    let part = (0..g.b)
+    // Samples in fixed contiguous groups: each group accumulates its samples in order, and the
+    // groups' partial sums are added in group order, so the weight and bias gradients do not
+    // depend on how rayon schedules the groups.
+    let groups = g.b.min(8);
+    let per = g.b.div_ceil(groups.max(1)).max(1);
+    let parts: Vec<Partial> = (0..g.b.div_ceil(per))
         .into_par_iter()
-        .fold(
-            || Partial {
+        .map(|gi| {
+            let mut pt = Partial {
                 dw: vec![0f32; g.o * ckk],
                 db: vec![0f32; g.o],
                 cols: vec![0f32; ckk * hw],
-            },
-            |mut pt, bi| {
+            };
+            for bi in gi * per..g.b.min((gi + 1) * per) {
                 let dyb = &dy[bi * g.o * hw..(bi + 1) * g.o * hw];
                 g.im2col(&x[bi * g.x_len()..(bi + 1) * g.x_len()], &mut pt.cols);
                 // SAFETY: dy_b is o × hw, colsᵀ hw × ckk, dW o × ckk; then Wᵀ ckk × o,
@@ -275,14 +280,15 @@ fn backward(
                         *d += row.iter().sum::<f32>();
                     }
                 }
-                pt
-            },
-        )
-        .reduce_with(|mut a, b| {
-            a.dw.iter_mut().zip(&b.dw).for_each(|(x, y)| *x += y);
-            a.db.iter_mut().zip(&b.db).for_each(|(x, y)| *x += y);
-            a
-        });
+            }
+            pt
+        })
+        .collect();
+    let part = parts.into_iter().reduce(|mut a, b| {
+        a.dw.iter_mut().zip(&b.dw).for_each(|(x, y)| *x += y);
+        a.db.iter_mut().zip(&b.db).for_each(|(x, y)| *x += y);
+        a
+    });
     let (dw, db) = match part {
         Some(p) => (p.dw, p.db),
         None => (vec![0f32; g.o * ckk], vec![0f32; g.o]),
@@ -450,6 +456,28 @@ mod tests {
                 };
                 assert!((fd - f64::from(an[i])).abs() < 1e-3, "element {i}: {fd} vs {}", an[i]);
             }
+        }
+        Ok(())
+    }
+
+    #[test]
+    fn gradients_are_bitwise_reproducible() -> Result<()> {
+        // The weight gradient sums over samples: the order of that sum must not depend on
+        // scheduling (it did with rayon's fold).
+        let x = Var::from_tensor(&uniform(&[13, 3, 9, 9], 1)?)?;
+        let w = Var::from_tensor(&uniform(&[8, 3, 3, 3], 2)?)?;
+        let b = Var::from_tensor(&uniform(&[8], 3)?)?;
+        let run = || -> Result<Vec<Vec<f32>>> {
+            let y = conv2d(&x, &w, Some(&b), 2, 1)?;
+            let grads = y.sqr()?.sum_all()?.backward()?;
+            [&w, &b]
+                .iter()
+                .map(|v| grads.get(v.as_tensor()).expect("gradient").flatten_all()?.to_vec1())
+                .collect()
+        };
+        let first = run()?;
+        for _ in 0..8 {
+            assert!(run()? == first, "conv2d gradients changed between identical calls");
         }
         Ok(())
     }

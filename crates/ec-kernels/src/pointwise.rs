@@ -179,18 +179,21 @@ impl CustomOp2 for BiasGelu {
         let dbias = with_f32(z, "bias_gelu z", |zs| {
             with_f32(bias, "bias_gelu bias", |b| {
                 with_f32(grad, "bias_gelu gradient", |dy| {
-                    Ok(dz
-                        .par_chunks_mut(f * ROWS_PER_TASK)
-                        .zip(zs.par_chunks(f * ROWS_PER_TASK))
-                        .zip(dy.par_chunks(f * ROWS_PER_TASK))
-                        .fold(
-                            || vec![0f32; f],
-                            |mut acc, ((dz, z), dy)| {
-                                gelu_grad_rows(z, b, dy, dz, &mut acc);
-                                acc
-                            },
-                        )
-                        .reduce(|| vec![0f32; f], add_into))
+                    // Partial bias sums over fixed row chunks, added in chunk order: the
+                    // result does not depend on how rayon schedules the chunks.
+                    let rows = dy.len() / f;
+                    let per = rows.div_ceil(64).max(ROWS_PER_TASK) * f;
+                    let partials: Vec<Vec<f32>> = dz
+                        .par_chunks_mut(per)
+                        .zip(zs.par_chunks(per))
+                        .zip(dy.par_chunks(per))
+                        .map(|((dz, z), dy)| {
+                            let mut acc = vec![0f32; f];
+                            gelu_grad_rows(z, b, dy, dz, &mut acc);
+                            acc
+                        })
+                        .collect();
+                    Ok(partials.into_iter().fold(vec![0f32; f], add_into))
                 })
             })
         })?;
@@ -341,6 +344,21 @@ mod tests {
             for (k, (a, r)) in run(true)?.iter().zip(&run(false)?).enumerate() {
                 assert_close(a, r, 1e-5, &format!("bias_gelu output {k} (y, dz, dbias)"))?;
             }
+        }
+        Ok(())
+    }
+
+    #[test]
+    fn bias_gelu_gradients_are_bitwise_reproducible() -> Result<()> {
+        let z = Var::from_tensor(&uniform(&[3000, 40], 1)?)?;
+        let bias = Var::from_tensor(&uniform(&[40], 2)?)?;
+        let run = || -> Result<Vec<f32>> {
+            let grads = bias_gelu(&z, &bias)?.sqr()?.sum_all()?.backward()?;
+            grads.get(bias.as_tensor()).expect("dbias").to_vec1()
+        };
+        let first = run()?;
+        for _ in 0..8 {
+            assert!(run()? == first, "bias gradient changed between identical calls");
         }
         Ok(())
     }
