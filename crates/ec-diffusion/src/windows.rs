@@ -307,9 +307,10 @@ mod tests {
     fn the_idle_tail_limits_window_starts_after_the_last_action() {
         let tmp = tempfile::tempdir().expect("tmp");
         // Actions 1 for t < 3, then idle (a residue below IDLE_ACTION): the last active step is 2.
-        let ds = super::test_util::dataset_with_actions(tmp.path(), &[10, 10], &[true, true], |t| {
-            if t < 3 { 1.0 } else { 1e-7 }
-        });
+        let ds =
+            super::test_util::dataset_with_actions(tmp.path(), &[10, 10], &[true, true], |t| {
+                if t < 3 { 1.0 } else { 1e-7 }
+            });
         let f = WindowFields::ground_truth();
         assert_eq!(Windows::load(&ds, &f, 5).expect("all").len(), 2 * 9);
         // Starts 0..=2 are active, plus 2 idle starts: 5 per episode.
