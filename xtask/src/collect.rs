@@ -101,7 +101,8 @@ pub struct CollectArgs {
     pub overwrite: bool,
 }
 
-fn bar(len: usize, what: &str) -> ProgressBar {
+/// A progress bar over `len` episodes labelled `what` (collection and expert evaluation).
+pub(crate) fn bar(len: usize, what: &str) -> ProgressBar {
     let pb = ProgressBar::new(len as u64);
     pb.set_style(
         ProgressStyle::with_template(

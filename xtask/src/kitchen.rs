@@ -2,7 +2,7 @@
 //! `expert-eval --env kitchen` and `bench kitchen`, and the kitchen's camera.
 
 use crate::bench::BenchArgs;
-use crate::collect::{CollectArgs, ExpertEvalArgs, PolicyName};
+use crate::collect::{CollectArgs, ExpertEvalArgs, PolicyName, bar};
 use anyhow::{Context, Result, bail};
 use ec_data::env::BatchEnv;
 use ec_data::metrics::MetricsSummary;
@@ -11,7 +11,6 @@ use ec_kitchen::rollout::{self, Existing, PolicyKind, RandomPolicy};
 use ec_kitchen::{KitchenBatch, KitchenConfig};
 use ec_render::{Camera, Renderer, RendererOptions, SceneRenderer};
 use glam::Vec3;
-use indicatif::{ProgressBar, ProgressStyle};
 use std::time::Instant;
 
 /// The kitchen's single fixed view (the original renders one view): behind and above the
@@ -45,19 +44,6 @@ fn config(episode_len: Option<usize>) -> Result<KitchenConfig> {
     }
     cfg.validate()?;
     Ok(cfg)
-}
-
-fn bar(len: usize, what: &str) -> ProgressBar {
-    let pb = ProgressBar::new(len as u64);
-    pb.set_style(
-        ProgressStyle::with_template(
-            "{msg} [{bar:30}] {pos}/{len} episodes  {elapsed_precise} elapsed, ETA {eta}",
-        )
-        .unwrap_or_else(|_| ProgressStyle::default_bar())
-        .progress_chars("=> "),
-    );
-    pb.set_message(what.to_string());
-    pb
 }
 
 /// `collect --env kitchen`.

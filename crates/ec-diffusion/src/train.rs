@@ -151,27 +151,29 @@ impl Trainer {
             }
         }
         self.adam.t += 1;
-        let (b1, b2, eps) = (0.9f64, 0.999f64, 1e-8f64);
-        let bc1 = 1.0 - b1.powi(self.adam.t as i32);
-        let bc2 = 1.0 - b2.powi(self.adam.t as i32);
+        // PyTorch's Adam (betas 0.9 / 0.999, eps 1e-8, no weight decay).
+        let s = ec_kernels::AdamStep {
+            lr: self.cfg.lr,
+            beta1: 0.9,
+            beta2: 0.999,
+            eps: 1e-8,
+            t: self.adam.t,
+        };
         for (k, v) in self.vars.iter().enumerate() {
             let Some(g) = grads[k].take() else { continue };
             if ec_kernels::supported(v.as_tensor()) {
                 // In place, one pass each for m, v and the parameter; the same arithmetic.
-                let s = ec_kernels::AdamStep {
-                    lr: self.cfg.lr,
-                    beta1: b1,
-                    beta2: b2,
-                    eps,
-                    t: self.adam.t,
-                };
                 ec_kernels::adam_step(v.as_tensor(), &self.adam.m[k], &self.adam.v[k], &g, s)?;
                 continue;
             }
-            let m = ((&self.adam.m[k] * b1)? + (&g * (1.0 - b1))?)?;
-            let vv = ((&self.adam.v[k] * b2)? + (g.sqr()? * (1.0 - b2))?)?;
-            let update = ((&m / bc1)? / ((&vv / bc2)?.sqrt()? + eps)?)?;
-            v.set(&(v.as_tensor() - (update * self.cfg.lr)?)?)?;
+            let (p, m, vv) = ec_kernels::adam_step_reference(
+                v.as_tensor(),
+                &self.adam.m[k],
+                &self.adam.v[k],
+                &g,
+                s,
+            )?;
+            v.set(&p)?;
             self.adam.m[k] = m;
             self.adam.v[k] = vv;
         }

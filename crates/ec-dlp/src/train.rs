@@ -231,9 +231,14 @@ impl Trainer {
         let grads = loss.total.backward()?;
         drop(out);
         self.adam_t += 1;
-        let (b1, b2, eps, lr) = (0.9f64, 0.999f64, self.cfg.adam_eps, self.lr());
-        let bc1 = 1.0 - b1.powi(self.adam_t as i32);
-        let bc2 = 1.0 - b2.powi(self.adam_t as i32);
+        let lr = self.lr();
+        let s = ec_kernels::AdamStep {
+            lr,
+            beta1: 0.9,
+            beta2: 0.999,
+            eps: self.cfg.adam_eps,
+            t: self.adam_t,
+        };
         for (k, var) in self.vars.iter().enumerate() {
             let Some(g) = grads.get(var.as_tensor()) else { continue };
             // Gradients computed by ops on tracked tensors carry their op graph: without the
@@ -241,14 +246,12 @@ impl Trainer {
             let g = &g.detach();
             if model.kernels.fused_for(var.as_tensor()) {
                 // In place, one pass each for m, v and the parameter; the same arithmetic.
-                let s = ec_kernels::AdamStep { lr, beta1: b1, beta2: b2, eps, t: self.adam_t };
                 ec_kernels::adam_step(var.as_tensor(), &self.m[k], &self.v[k], g, s)?;
                 continue;
             }
-            let m = ((&self.m[k] * b1)? + (g * (1.0 - b1))?)?;
-            let v = ((&self.v[k] * b2)? + (g.sqr()? * (1.0 - b2))?)?;
-            let update = ((&m / bc1)? / ((&v / bc2)?.sqrt()? + eps)?)?;
-            var.set(&(var.as_tensor() - (update * lr)?)?)?;
+            let (p, m, v) =
+                ec_kernels::adam_step_reference(var.as_tensor(), &self.m[k], &self.v[k], g, s)?;
+            var.set(&p)?;
             self.m[k] = m;
             self.v[k] = v;
         }
