@@ -115,10 +115,7 @@ fn softmax_rows(p: &mut [f32], t: usize) {
 #[target_feature(enable = "avx512f")]
 fn softmax_rows_x16(p: &mut [f32], t: usize) {
     use std::arch::x86_64::*;
-    let mask = |j: usize| -> __mmask16 {
-        let n = (t - j).min(16);
-        if n == 16 { 0xffff } else { ((1u32 << n) - 1) as __mmask16 }
-    };
+    let mask = |j: usize| math::x16::lanes(t, j);
     for row in p.chunks_exact_mut(t) {
         let ptr = row.as_mut_ptr();
         // SAFETY: masked lanes stay inside the row of t elements.

@@ -48,6 +48,14 @@ pub(crate) fn erf(x: f32) -> f32 {
 pub(crate) mod x16 {
     use std::arch::x86_64::*;
 
+    /// The lanes of a 16-wide block starting at column `j` of a row of `len` columns: all 16,
+    /// or the first `len − j` for the tail (none when `j ≥ len`).
+    #[inline]
+    pub(crate) fn lanes(len: usize, j: usize) -> __mmask16 {
+        let n = len.saturating_sub(j).min(16);
+        if n == 16 { 0xffff } else { ((1u32 << n) - 1) as __mmask16 }
+    }
+
     #[inline]
     #[target_feature(enable = "avx512f")]
     pub(crate) fn exp(x: __m512) -> __m512 {

@@ -65,11 +65,7 @@ mod wide {
     use crate::math::x16;
     use std::arch::x86_64::*;
 
-    /// Lanes of `f` columns: full 16-lane blocks, then a masked tail.
-    fn mask(f: usize, j: usize) -> __mmask16 {
-        let n = (f - j).min(16);
-        if n == 16 { 0xffff } else { ((1u32 << n) - 1) as __mmask16 }
-    }
+    use x16::lanes as mask;
 
     #[target_feature(enable = "avx512f")]
     pub(super) fn gelu_rows(z: &[f32], bias: &[f32], y: &mut [f32]) {

@@ -306,11 +306,7 @@ mod avx512 {
             c60 c61 6, c70 c71 7, c80 c81 8, c90 c91 9, ca0 ca1 10, cb0 cb1 11
         );
         // Masks for a partial tile's columns.
-        let mask = |lo: usize| -> __mmask16 {
-            let cols = w.saturating_sub(lo).min(16);
-            if cols == 16 { 0xffff } else { ((1u32 << cols) - 1) as __mmask16 }
-        };
-        let (m0, m1) = (mask(0), mask(16));
+        let (m0, m1) = (crate::math::x16::lanes(w, 0), crate::math::x16::lanes(w, 16));
         for (r, acc_r) in acc.iter().enumerate().take(h) {
             // SAFETY: row r of the tile has w valid elements at c + r·ldc; masked lanes are
             // neither read nor written.
