@@ -277,7 +277,7 @@ fn bench_denoiser(a: &BenchArgs) -> Result<()> {
             KernelChoice::Fused => ec_transformer::Kernels::Fused,
             KernelChoice::Reference => ec_transformer::Kernels::Reference,
         };
-        let net = ec_transformer::Denoiser::with_kernels(
+        let mut net = ec_transformer::Denoiser::with_kernels(
             &cfg,
             kernels,
             ec_transformer::seeded_var_builder(&varmap, 0, DType::F32, &dev),
@@ -296,6 +296,8 @@ fn bench_denoiser(a: &BenchArgs) -> Result<()> {
             trainer.train_step(&diffusion, &net, &data, &dev)?;
         }
         let train_s = t0.elapsed().as_secs_f64() / iters as f64;
+        // Sampling runs as a loaded policy does, on frozen weights.
+        net.freeze_weights()?;
         let mut sample = Vec::new();
         for b in [1usize, 96] {
             let state = Tensor::zeros((b, 480), DType::F32, &dev)?;

@@ -71,6 +71,25 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
                 err(&xt.i((.., 0, ..a))?)?
             );
         }
+        let (state, goal) = diffusion.conditions(&x0)?;
+        let a0 = x0.i((.., 0, ..a))?;
+        let plan = diffusion.sample_ddpm(&net, &state, &goal, 5)?;
+        let per_dim = (plan.i((.., 0, ..a))? - &a0)?.abs()?.mean(0)?.to_vec1::<f32>()?;
+        println!("  full DDPM sampling: a0 error per dim {per_dim:.3?}");
+        if prefix == "ema." {
+            let policy = ec_diffusion::policy::Policy::load(pdir.as_ref(), &dev)?;
+            let mut s = state.flatten_all()?.to_vec1::<f32>()?;
+            let mut g = goal.flatten_all()?.to_vec1::<f32>()?;
+            spec.entity_norm.unnormalize(&mut s);
+            spec.entity_norm.unnormalize(&mut g);
+            let act = policy.act(&s, &g, 5)?;
+            let mut a0v = a0.flatten_all()?.to_vec1::<f32>()?;
+            spec.action_norm.unnormalize(&mut a0v);
+            let e: f32 =
+                act.iter().zip(&a0v).map(|(p, q)| (p - q).abs()).sum::<f32>() / act.len() as f32;
+            let z: f32 = a0v.iter().map(|q| q.abs()).sum::<f32>() / act.len() as f32;
+            println!("  policy.act raw a0 L1 {e:.4}, zero {z:.4}");
+        }
     }
     Ok(())
 }

@@ -123,8 +123,9 @@ impl Policy {
             candle_core::bail!("{}: no 'ema.*' tensors", tp.display());
         }
         let vb = VarBuilder::from_tensors(ema, DType::F32, dev);
-        let net = ec_transformer::Denoiser::new(&spec.net, vb)
+        let mut net = ec_transformer::Denoiser::new(&spec.net, vb)
             .map_err(|e| candle_core::Error::msg(format!("{}: {e}", tp.display())))?;
+        net.freeze_weights()?; // a loaded policy's weights never change
         let diffusion = Diffusion::new(spec.diffusion.clone(), dev)?;
         Ok(Self { spec, net, diffusion, dev: dev.clone() })
     }

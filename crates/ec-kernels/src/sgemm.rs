@@ -17,7 +17,7 @@ const MR: usize = 12;
 /// Columns of the register tile (two zmm registers).
 const NR: usize = 32;
 /// Depth of a K block (the packed B block stays in L2).
-const KC: usize = 256;
+const KC: usize = 128;
 /// Most rows per task (a multiple of MR).
 const MC: usize = 96;
 
@@ -109,39 +109,99 @@ pub(crate) unsafe fn sgemm(
     }
 }
 
-/// Packs rows `k0..k0+kc` of B into `NR`-column panels, k-major inside a panel, zero-padded.
-fn pack_b(b: View, k0: usize, kc: usize, n: usize, out: &mut Vec<f32>) {
+/// Packs all of B, K block after K block, each into `NR`-column panels (k-major inside a
+/// panel, zero-padded): K block `k0` starts at `k0 · panels · NR`.
+///
+/// Only the padding of a last, partial panel is zeroed, and a transposed B (a weight `W` read
+/// as `Wᵀ`) is read along its contiguous rows. With `parallel` the panels are packed on rayon's
+/// pool: at a few hundred rows of A (sampling at batch 1) packing a weight is a tenth of the
+/// product.
+fn pack_b(b: View, k: usize, n: usize, out: &mut Vec<f32>, parallel: bool) {
     let panels = n.div_ceil(NR);
-    out.clear();
-    out.resize(panels * kc * NR, 0.0);
-    for (p, panel) in out.chunks_exact_mut(kc * NR).enumerate() {
+    let len = k * panels * NR;
+    // Every element is written below (the padding explicitly): a reused buffer only grows, and
+    // only a prefix of it is used (shrinking it would zero the regrown part on the next call).
+    if out.len() < len {
+        out.resize(len, 0.0);
+    }
+    let mut tasks = Vec::with_capacity(k.div_ceil(KC) * panels);
+    let mut rest = &mut out[..len];
+    for k0 in (0..k).step_by(KC) {
+        let kc = KC.min(k - k0);
+        let (block, tail) = rest.split_at_mut(kc * panels * NR);
+        rest = tail;
+        tasks.extend(
+            block.chunks_exact_mut(kc * NR).enumerate().map(|(p, panel)| (k0, kc, p, panel)),
+        );
+    }
+    let pack = |(k0, kc, p, panel): (usize, usize, usize, &mut [f32])| {
+        let b = &b; // the whole (Sync) view, not its raw-pointer field
         let j0 = p * NR;
         let w = NR.min(n - j0);
-        for kk in 0..kc {
-            let dst = &mut panel[kk * NR..kk * NR + w];
-            // SAFETY: (k0 + kk, j0 + j) lies inside B's k × n (caller's contract of sgemm).
-            unsafe {
-                let row = b.ptr.add((k0 + kk) * b.rs + j0 * b.cs);
-                if b.cs == 1 {
-                    std::ptr::copy_nonoverlapping(row, dst.as_mut_ptr(), w);
-                } else {
-                    for (j, d) in dst.iter_mut().enumerate() {
-                        *d = *row.add(j * b.cs);
+        if w < NR {
+            panel.fill(0.0);
+        }
+        if b.cs == 1 {
+            for kk in 0..kc {
+                // SAFETY: (k0 + kk, j0 .. j0 + w) lies inside B's k × n (sgemm's contract).
+                unsafe {
+                    let row = b.ptr.add((k0 + kk) * b.rs + j0);
+                    std::ptr::copy_nonoverlapping(row, panel.as_mut_ptr().add(kk * NR), w);
+                }
+            }
+        } else {
+            // Column j of B is contiguous along k (stride rs): full 16 × 16 blocks are
+            // transposed in registers, the rest read column by column.
+            let mut kk0 = 0;
+            #[cfg(target_arch = "x86_64")]
+            if b.rs == 1 && w == NR && has_avx512() {
+                while kk0 + 16 <= kc {
+                    for half in 0..2 {
+                        // SAFETY: columns j0 + 16·half .. +16 and depths k0 + kk0 .. +16 lie
+                        // inside B; the panel holds kc · NR values; AVX-512 was detected.
+                        unsafe {
+                            avx512::transpose16(
+                                b.ptr.add((k0 + kk0) + (j0 + 16 * half) * b.cs),
+                                b.cs,
+                                panel.as_mut_ptr().add(kk0 * NR + 16 * half),
+                                NR,
+                            )
+                        };
                     }
+                    kk0 += 16;
+                }
+            }
+            for j in 0..w {
+                // SAFETY: (k0 .. k0 + kc, j0 + j) lies inside B's k × n.
+                let col = unsafe { b.ptr.add(k0 * b.rs + (j0 + j) * b.cs) };
+                for kk in kk0..kc {
+                    // SAFETY: as above.
+                    panel[kk * NR + j] = unsafe { *col.add(kk * b.rs) };
                 }
             }
         }
+    };
+    if parallel && tasks.len() > 1 && k * n >= 1 << 14 {
+        tasks.into_par_iter().for_each(pack);
+    } else {
+        tasks.into_iter().for_each(pack);
     }
 }
 
 /// Packs rows `i0..i0+mc`, depth `k0..k0+kc` of A into `MR`-row panels, k-major, zero-padded.
 fn pack_a(a: View, i0: usize, mc: usize, k0: usize, kc: usize, out: &mut Vec<f32>) {
     let panels = mc.div_ceil(MR);
-    out.clear();
-    out.resize(panels * kc * MR, 0.0);
-    for (p, panel) in out.chunks_exact_mut(kc * MR).enumerate() {
+    let len = panels * kc * MR;
+    // As in `pack_b`: every element is written below, a reused buffer only grows.
+    if out.len() < len {
+        out.resize(len, 0.0);
+    }
+    for (p, panel) in out[..len].chunks_exact_mut(kc * MR).enumerate() {
         let r0 = i0 + p * MR;
         let h = MR.min(i0 + mc - r0);
+        if h < MR {
+            panel.fill(0.0);
+        }
         if a.rs == 1 {
             // A stored transposed: the panel's rows are contiguous for every depth.
             for kk in 0..kc {
@@ -153,19 +213,54 @@ fn pack_a(a: View, i0: usize, mc: usize, k0: usize, kc: usize, out: &mut Vec<f32
             }
             continue;
         }
-        // Depth-major: each depth's MR values are written contiguously, read from MR
-        // sequential row streams.
-        let mut rows = [std::ptr::null::<f32>(); MR];
-        for (r, row) in rows.iter_mut().enumerate().take(h) {
-            // SAFETY: (r0 + r, k0) lies inside A's m × k.
-            *row = unsafe { a.ptr.add((r0 + r) * a.rs + k0 * a.cs) };
-        }
-        for (kk, dst) in panel.chunks_exact_mut(MR).enumerate() {
-            for (d, row) in dst.iter_mut().zip(&rows).take(h) {
-                // SAFETY: (r0 + r, k0 + kk) lies inside A's m × k.
-                *d = unsafe { *row.add(kk * a.cs) };
+        // Row-major A: each row is read in order and written with stride MR.
+        for r in 0..h {
+            // SAFETY: (r0 + r, k0 .. k0 + kc) lies inside A's m × k.
+            let row = unsafe { a.ptr.add((r0 + r) * a.rs + k0 * a.cs) };
+            if a.cs == 1 {
+                // SAFETY: kc contiguous values of row r.
+                let src = unsafe { std::slice::from_raw_parts(row, kc) };
+                for (kk, &v) in src.iter().enumerate() {
+                    panel[kk * MR + r] = v;
+                }
+            } else {
+                for kk in 0..kc {
+                    // SAFETY: as above.
+                    panel[kk * MR + r] = unsafe { *row.add(kk * a.cs) };
+                }
             }
         }
+    }
+}
+
+thread_local! {
+    /// Packing buffers kept per thread between calls: allocating and zeroing them anew was
+    /// a twentieth of sampling at batch 1.
+    static B_PACK: std::cell::Cell<Vec<f32>> = const { std::cell::Cell::new(Vec::new()) };
+    static A_PACK: std::cell::Cell<Vec<f32>> = const { std::cell::Cell::new(Vec::new()) };
+}
+
+/// The thread's buffer (empty if a nested call on this thread holds it).
+fn take_buffer(key: &'static std::thread::LocalKey<std::cell::Cell<Vec<f32>>>) -> Vec<f32> {
+    key.with(|cell| cell.take())
+}
+
+/// A thread's A-packing buffer, given back when the task ends.
+struct Reuse {
+    buf: Vec<f32>,
+    key: &'static std::thread::LocalKey<std::cell::Cell<Vec<f32>>>,
+}
+
+impl Reuse {
+    fn new(key: &'static std::thread::LocalKey<std::cell::Cell<Vec<f32>>>) -> Self {
+        Self { buf: take_buffer(key), key }
+    }
+}
+
+impl Drop for Reuse {
+    fn drop(&mut self) {
+        let buf = std::mem::take(&mut self.buf);
+        self.key.with(|cell| cell.replace(buf));
     }
 }
 
@@ -201,20 +296,23 @@ mod avx512 {
         parallel: bool,
     ) {
         let c = CPtr(c);
-        let mut bpack = Vec::new();
+        let mut bpack = take_buffer(&B_PACK);
+        pack_b(b, k, n, &mut bpack, parallel);
+        let panels = n.div_ceil(NR);
         let mcb = block_rows(m, parallel);
         let blocks = m.div_ceil(mcb);
-        for k0 in (0..k).step_by(KC) {
-            let kc = KC.min(k - k0);
-            pack_b(b, k0, kc, n, &mut bpack);
-            let acc = accumulate || k0 > 0;
-            let bp = &bpack;
-            let run = |blk: usize, apack: &mut Vec<f32>| {
-                let i0 = blk * mcb;
-                let mc = mcb.min(m - i0);
-                // A stored transposed (12 contiguous values per depth) is read in place, but for
-                // a last, partial panel, packed zero-padded so that the kernel never reads past
-                // A. Row-major A is packed: 12 rows a power-of-two stride apart alias in L1.
+        let bp = &bpack;
+        // One task per block of rows, through every K block: one parallel region per product.
+        let run = |blk: usize, apack: &mut Vec<f32>| {
+            let i0 = blk * mcb;
+            let mc = mcb.min(m - i0);
+            for k0 in (0..k).step_by(KC) {
+                let kc = KC.min(k - k0);
+                let acc = accumulate || k0 > 0;
+                let bk = &bp[k0 * panels * NR..(k0 + kc) * panels * NR];
+                // A stored transposed (12 contiguous values per depth) is read in place, but
+                // for a last, partial panel, packed zero-padded so that the kernel never reads
+                // past A. Row-major A is packed: 12 rows a power-of-two stride apart alias in L1.
                 let full = if a.rs == 1 { mc / MR } else { 0 };
                 if full * MR < mc {
                     pack_a(a, i0 + full * MR, mc - full * MR, k0, kc, apack);
@@ -229,12 +327,12 @@ mod avx512 {
                         // SAFETY: the packed panels of rows from i0 + full·MR, kc·MR each.
                         (unsafe { apack.as_ptr().add((pi - full) * kc * MR) }, 1, MR)
                     };
-                    for (pj, bpn) in bp.chunks_exact(kc * NR).enumerate() {
+                    for (pj, bpn) in bk.chunks_exact(kc * NR).enumerate() {
                         let j0 = pj * NR;
                         let w = NR.min(n - j0);
                         // SAFETY: the tile (r0.., j0..) of h × w lies inside C, the A panel
-                        // has MR rows of kc values at (a_rs, a_cs); AVX-512 was detected by the
-                        // caller.
+                        // has MR rows of kc values at (a_rs, a_cs); AVX-512 was detected by
+                        // the caller.
                         unsafe {
                             kernel(
                                 kc,
@@ -249,12 +347,69 @@ mod avx512 {
                         };
                     }
                 }
-            };
-            if parallel && blocks > 1 {
-                (0..blocks).into_par_iter().for_each_init(Vec::new, |ap, blk| run(blk, ap));
-            } else {
-                let mut ap = Vec::new();
-                (0..blocks).for_each(|blk| run(blk, &mut ap));
+            }
+        };
+        if parallel && blocks > 1 {
+            (0..blocks)
+                .into_par_iter()
+                .for_each_init(|| Reuse::new(&A_PACK), |ap, blk| run(blk, &mut ap.buf));
+        } else {
+            let mut ap = Reuse::new(&A_PACK);
+            (0..blocks).for_each(|blk| run(blk, &mut ap.buf));
+        }
+        B_PACK.with(|cell| cell.replace(bpack));
+    }
+
+    /// Writes the transpose of the 16 × 16 block at `src` (rows `ld_src` apart) to `dst` (rows
+    /// `ld_dst` apart): `dst[i][j] = src[j][i]`.
+    ///
+    /// # Safety
+    /// Both blocks must be valid (16 rows of 16 values); AVX-512F must be available.
+    #[target_feature(enable = "avx512f")]
+    pub(super) unsafe fn transpose16(src: *const f32, ld_src: usize, dst: *mut f32, ld_dst: usize) {
+        // SAFETY: the caller's contract; the shuffles only move lanes.
+        unsafe {
+            let r: [__m512; 16] = std::array::from_fn(|i| _mm512_loadu_ps(src.add(i * ld_src)));
+            // Interleave pairs of rows (32-bit), then pairs of pairs (64-bit).
+            let t: [__m512; 16] = std::array::from_fn(|i| {
+                let (a, b) = (r[i & !1], r[i | 1]);
+                if i % 2 == 0 { _mm512_unpacklo_ps(a, b) } else { _mm512_unpackhi_ps(a, b) }
+            });
+            let u: [__m512; 16] = std::array::from_fn(|i| {
+                let g = i / 4 * 4;
+                let (a, b) = (t[g + (i % 4) / 2], t[g + 2 + (i % 4) / 2]);
+                if i % 2 == 0 {
+                    _mm512_shuffle_ps::<0x44>(a, b)
+                } else {
+                    _mm512_shuffle_ps::<0xEE>(a, b)
+                }
+            });
+            // u[4q + c] holds, in each 128-bit lane L, column c of rows 4q..4q+4 for depths
+            // 4L..4L+4 of lane L; gather the lanes across the four quads.
+            let v: [__m512; 16] = std::array::from_fn(|i| {
+                let c = i % 4;
+                let (a, b) = if i < 8 { (u[c], u[4 + c]) } else { (u[8 + c], u[12 + c]) };
+                if (i / 4) % 2 == 0 {
+                    _mm512_shuffle_f32x4::<0x88>(a, b)
+                } else {
+                    _mm512_shuffle_f32x4::<0xDD>(a, b)
+                }
+            });
+            for i in 0..16 {
+                let c = i % 4;
+                let lane_pair = i / 4; // which 128-bit lane of the source rows
+                let (a, b) = match lane_pair {
+                    0 => (v[c], v[8 + c]),
+                    1 => (v[4 + c], v[12 + c]),
+                    2 => (v[c], v[8 + c]),
+                    _ => (v[4 + c], v[12 + c]),
+                };
+                let o = if lane_pair < 2 {
+                    _mm512_shuffle_f32x4::<0x88>(a, b)
+                } else {
+                    _mm512_shuffle_f32x4::<0xDD>(a, b)
+                };
+                _mm512_storeu_ps(dst.add(i * ld_dst), o);
             }
         }
     }
@@ -349,10 +504,30 @@ mod tests {
         c
     }
 
+    #[cfg(target_arch = "x86_64")]
+    #[test]
+    fn register_transpose_of_a_16_by_16_block() {
+        if !has_avx512() {
+            return;
+        }
+        let src: Vec<f32> = (0..16 * 20).map(|v| v as f32).collect();
+        let mut dst = vec![-1f32; 16 * 18];
+        // SAFETY: 16 rows of 20 (read 16) and 16 rows of 18 (written 16).
+        unsafe { avx512::transpose16(src.as_ptr(), 20, dst.as_mut_ptr(), 18) };
+        for i in 0..16 {
+            for j in 0..18 {
+                let want = if j < 16 { src[j * 20 + i] } else { -1.0 };
+                assert_eq!(dst[i * 18 + j], want, "dst[{i}][{j}]");
+            }
+        }
+    }
+
     #[test]
     fn matches_a_naive_product_for_every_layout_and_edge() {
         let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(5);
-        for &(m, n, k) in &[(1, 1, 1), (13, 33, 7), (96, 64, 256), (200, 45, 300), (7, 130, 513)] {
+        for &(m, n, k) in
+            &[(1, 1, 1), (13, 33, 7), (96, 64, 256), (200, 45, 300), (7, 130, 513), (30, 96, 150)]
+        {
             let av: Vec<f32> = (0..m * k).map(|_| rng.random_range(-1.0..1.0)).collect();
             let bv: Vec<f32> = (0..k * n).map(|_| rng.random_range(-1.0..1.0)).collect();
             for (ta, tb) in [(false, false), (true, false), (false, true), (true, true)] {

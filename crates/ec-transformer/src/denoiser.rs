@@ -220,6 +220,14 @@ impl Denoiser {
         Tensor::cat(&[action_out, entity_out], 2) // [B, H, A + P·F]
     }
 
+    /// For inference on fixed weights (a loaded policy): the fused path's concatenated
+    /// weights are built once here rather than at every forward. Training this network
+    /// afterwards would leave those copies stale, so only call it on weights that no longer
+    /// change.
+    pub fn freeze_weights(&mut self) -> Result<()> {
+        self.particle_transformer.freeze()
+    }
+
     /// The view embedding of every entity slot, view-major: `[1, 1, P, D]`.
     fn view_embedding(&self) -> Result<Tensor> {
         let (m, d) = (self.cfg.entities_per_view, self.cfg.width);
@@ -618,6 +626,19 @@ mod tests {
                 assert!(diff <= 1e-4 * (1.0 + scale), "{name}: gradients differ by {diff}");
             }
         }
+        Ok(())
+    }
+
+    #[test]
+    fn frozen_weights_give_the_same_outputs() -> Result<()> {
+        let cfg = small(2);
+        let (_varmap, net) = seeded(&cfg, 31)?;
+        let x = uniform(&[2, 3, cfg.transition_dim()], 32)?;
+        let t = Tensor::new(&[1u32, 3], &Device::Cpu)?;
+        let before = net.forward(&x, &t)?.flatten_all()?.to_vec1::<f32>()?;
+        let mut frozen = net.clone();
+        frozen.freeze_weights()?;
+        assert_eq!(frozen.forward(&x, &t)?.flatten_all()?.to_vec1::<f32>()?, before);
         Ok(())
     }
 

@@ -27,6 +27,8 @@ struct SelfAttention {
     proj: Linear,
     heads: usize,
     head_dim: usize,
+    /// `[3D, D]` q/k/v weights concatenated once, for inference ([`ParticleTransformer::freeze`]).
+    frozen_qkv: Option<Tensor>,
 }
 
 impl SelfAttention {
@@ -39,7 +41,15 @@ impl SelfAttention {
             proj: linear_transformer(d, d, false, vb.pp("proj"))?,
             heads: cfg.heads,
             head_dim: cfg.head_dim(),
+            frozen_qkv: None,
         })
+    }
+
+    fn qkv_weight(&self) -> Result<Tensor> {
+        match &self.frozen_qkv {
+            Some(w) => Ok(w.clone()),
+            None => Tensor::cat(&[self.query.weight(), self.key.weight(), self.value.weight()], 0),
+        }
     }
 
     /// # Shapes
@@ -72,7 +82,7 @@ impl SelfAttention {
     /// The same with one packed q/k/v matmul and the fused attention kernel.
     fn forward_fused(&self, x: &Tensor) -> Result<Tensor> {
         let (b, n, h, d) = x.dims4()?;
-        let w_qkv = Tensor::cat(&[self.query.weight(), self.key.weight(), self.value.weight()], 0)?; // [3D, D]
+        let w_qkv = self.qkv_weight()?; // [3D, D]
         let qkv = ec_kernels::linear(x, &w_qkv, None)?.reshape((b, n * h, 3 * d))?; // [B, N·H, 3D]
         let y = ec_kernels::attention(&qkv, self.heads)?; // [B, N·H, D]
         ec_kernels::linear(&y, self.proj.weight(), None)?.reshape((b, n, h, d)) // [B, N, H, D]
@@ -120,6 +130,8 @@ struct AdaLnBlock {
     /// gate_mlp
     scale_2: Linear,
     kernels: Kernels,
+    /// The six modulation weights `[6D, D]` and biases `[6D]` concatenated once, for inference.
+    frozen_mods: Option<(Tensor, Tensor)>,
 }
 
 impl AdaLnBlock {
@@ -136,7 +148,35 @@ impl AdaLnBlock {
             scale_1: modulation("scale_1")?,
             scale_2: modulation("scale_2")?,
             kernels,
+            frozen_mods: None,
         })
+    }
+
+    /// The six modulation Linears as one: weights `[6D, D]`, biases `[6D]`.
+    fn modulation_weights(&self) -> Result<(Tensor, Tensor)> {
+        if let Some(wb) = &self.frozen_mods {
+            return Ok(wb.clone());
+        }
+        let mods = [
+            &self.gamma_1,
+            &self.beta_1,
+            &self.gamma_2,
+            &self.beta_2,
+            &self.scale_1,
+            &self.scale_2,
+        ];
+        let weights = mods.iter().map(|l| l.weight().clone()).collect::<Vec<_>>();
+        let biases = mods
+            .iter()
+            .map(|l| l.bias().cloned().ok_or_else(|| candle_core::Error::Msg("bias".into())))
+            .collect::<Result<Vec<_>>>()?;
+        Ok((Tensor::cat(&weights, 0)?, Tensor::cat(&biases, 0)?))
+    }
+
+    fn freeze(&mut self) -> Result<()> {
+        self.frozen_mods = Some(self.modulation_weights()?);
+        self.attn.frozen_qkv = Some(self.attn.qkv_weight()?);
+        Ok(())
     }
 
     /// `x + gate_msa ⊙ Attn(modulate(LN(x)))`, then `x + gate_mlp ⊙ MLP(modulate(LN(x)))`.
@@ -165,20 +205,8 @@ impl AdaLnBlock {
     /// The same with the six modulations as one matmul and the fused kernels.
     fn forward_fused(&self, x: &Tensor, c: &Tensor) -> Result<Tensor> {
         let d = x.dim(3)?;
-        let mods = [
-            &self.gamma_1,
-            &self.beta_1,
-            &self.gamma_2,
-            &self.beta_2,
-            &self.scale_1,
-            &self.scale_2,
-        ];
-        let weights = mods.iter().map(|l| l.weight().clone()).collect::<Vec<_>>();
-        let biases = mods
-            .iter()
-            .map(|l| l.bias().cloned().ok_or_else(|| candle_core::Error::Msg("bias".into())))
-            .collect::<Result<Vec<_>>>()?;
-        let m = ec_kernels::linear(c, &Tensor::cat(&weights, 0)?, Some(&Tensor::cat(&biases, 0)?))?; // [B, H, 6D]
+        let (w_mod, b_mod) = self.modulation_weights()?;
+        let m = ec_kernels::linear(c, &w_mod, Some(&b_mod))?; // [B, H, 6D]
         let part = |k: usize| m.narrow(2, k * d, d)?.contiguous(); // [B, H, D]
         let [scale_msa, shift_msa, scale_mlp, shift_mlp, gate_msa, gate_mlp] =
             [part(0)?, part(1)?, part(2)?, part(3)?, part(4)?, part(5)?];
@@ -253,6 +281,13 @@ impl ParticleTransformer {
             head: linear_transformer(d, d, false, vb.pp("head"))?,
             kernels,
         })
+    }
+
+    /// Concatenates the fused kernels' packed weights once instead of at every forward. The
+    /// weights must not change afterwards (training would leave the copies stale): for loaded
+    /// policies only.
+    pub(crate) fn freeze(&mut self) -> Result<()> {
+        self.blocks.iter_mut().try_for_each(AdaLnBlock::freeze)
     }
 
     /// # Shapes
