@@ -12,8 +12,9 @@ use rand_chacha::ChaCha8Rng;
 use rand_distr::{Distribution, StandardNormal};
 use serde::{Deserialize, Serialize};
 
-/// A network that estimates x0 from a noisy trajectory and the diffusion step.
-pub trait DenoiseNet {
+/// A network that estimates x0 from a noisy trajectory and the diffusion step (`Sync`, so
+/// that whole sampling loops and training steps run on rayon's pool).
+pub trait DenoiseNet: Sync {
     /// `x [B, H, A + P·F]`, `t [B]` (u32) → x̂0 `[B, H, A + P·F]`.
     fn forward(&self, x: &Tensor, t: &Tensor) -> Result<Tensor>;
 }
@@ -186,6 +187,16 @@ impl Diffusion {
         goal: &Tensor,
         seed: u64,
     ) -> Result<Tensor> {
+        ec_kernels::on_pool(|| self.sample_ddpm_here(net, state, goal, seed))
+    }
+
+    fn sample_ddpm_here(
+        &self,
+        net: &dyn DenoiseNet,
+        state: &Tensor,
+        goal: &Tensor,
+        seed: u64,
+    ) -> Result<Tensor> {
         let dev = state.device();
         let b = state.dim(0)?;
         let shape = (b, self.cfg.horizon, self.cfg.transition_dim());
@@ -211,6 +222,17 @@ impl Diffusion {
     /// Deterministic DDIM sampling (η = 0) over `steps` evenly spaced diffusion steps
     /// (`steps ≤ T`; `steps == T` visits every step), a faster option than [`Self::sample_ddpm`].
     pub fn sample_ddim(
+        &self,
+        net: &dyn DenoiseNet,
+        state: &Tensor,
+        goal: &Tensor,
+        steps: usize,
+        seed: u64,
+    ) -> Result<Tensor> {
+        ec_kernels::on_pool(|| self.sample_ddim_here(net, state, goal, steps, seed))
+    }
+
+    fn sample_ddim_here(
         &self,
         net: &dyn DenoiseNet,
         state: &Tensor,

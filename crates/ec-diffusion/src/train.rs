@@ -116,6 +116,16 @@ impl Trainer {
         data: &Windows,
         dev: &Device,
     ) -> Result<StepLog> {
+        ec_kernels::on_pool(|| self.train_step_here(diffusion, net, data, dev))
+    }
+
+    fn train_step_here(
+        &mut self,
+        diffusion: &Diffusion,
+        net: &dyn DenoiseNet,
+        data: &Windows,
+        dev: &Device,
+    ) -> Result<StepLog> {
         let (h, d) = (data.horizon, data.transition_dim());
         let mut grads: Vec<Option<Tensor>> = vec![None; self.vars.len()];
         let (mut loss_sum, mut a0_sum) = (0f32, 0f32);

@@ -11,7 +11,7 @@ use std::sync::Mutex;
 use candle_core::{CpuStorage, CustomOp1, Error, Layout, Result, Shape, Tensor};
 use rayon::prelude::*;
 
-use crate::cpu::{SendPtr, View, f32_slice, with_f32};
+use crate::cpu::{SendPtr, View, f32_slice, with_f32, written_by};
 use crate::math;
 use crate::sgemm::sgemm;
 
@@ -157,30 +157,28 @@ impl CustomOp1 for Attention {
         let dm = Dims::of(l.shape(), self.heads)?;
         let x = f32_slice(s, l, "attention qkv")?;
         let Dims { b, t, d, heads, hd } = dm;
-        let mut out = vec![0f32; b * t * d];
-        let mut probs = vec![0f32; b * heads * t * t];
-        let out_ptr = SendPtr::new(&mut out);
-        probs.par_chunks_mut(t * t).enumerate().for_each(|(u, p)| {
+        // Neither buffer is zeroed: every head of every sample writes its t × t scores and its
+        // hd columns of every output row (accumulate = false) before anything reads them.
+        let run = |u: usize, p_ptr: SendPtr, out_ptr: SendPtr| {
             let (bi, h) = (u / heads, u % heads);
             let [q, k, v] = dm.qkv_offsets(bi, h);
-            // SAFETY: the views address head h of sample bi inside `x` and `p`; each task
-            // writes only its own head's columns of `out`.
+            let p = p_ptr.at(u * t * t);
+            // SAFETY: the views address head h of sample bi inside `x` and task u's t × t
+            // block of the scores; each task writes only its own head's columns of `out`.
             unsafe {
                 mm(
                     t,
                     t,
                     hd,
-                    p.as_mut_ptr(),
+                    p,
                     t,
                     false,
                     View::rows(x.as_ptr().add(q), 3 * d),
                     View::transposed(x.as_ptr().add(k), 3 * d),
                     dm.scale(),
                 );
-            }
-            softmax_rows(p, t);
-            // SAFETY: as above.
-            unsafe {
+                // The block is initialised now.
+                softmax_rows(std::slice::from_raw_parts_mut(p, t * t), t);
                 mm(
                     t,
                     hd,
@@ -188,12 +186,22 @@ impl CustomOp1 for Attention {
                     out_ptr.at(dm.out_offset(bi, h)),
                     d,
                     false,
-                    View::rows(p.as_ptr(), t),
+                    View::rows(p, t),
                     View::rows(x.as_ptr().add(v), 3 * d),
                     1.0,
                 );
             }
-        });
+        };
+        let mut out = Vec::new();
+        // SAFETY: as said above, every element of both buffers is written before it is read.
+        let probs = unsafe {
+            written_by(b * heads * t * t, |pp| {
+                out = written_by(b * t * d, |op| {
+                    let (pp, op) = (SendPtr::from_raw(pp), SendPtr::from_raw(op));
+                    (0..b * heads).into_par_iter().for_each(|u| run(u, pp, op));
+                });
+            })
+        };
         *self.probs.lock().map_err(|_| Error::Msg("attention: poisoned cache".into()))? =
             Some(probs);
         Ok((CpuStorage::F32(out), Shape::from((b, t, d))))

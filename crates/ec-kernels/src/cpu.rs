@@ -45,6 +45,11 @@ impl SendPtr {
         Self(v.as_mut_ptr())
     }
 
+    /// A pointer into a buffer being filled (e.g. inside [`written_by`]).
+    pub(crate) fn from_raw(p: *mut f32) -> Self {
+        Self(p)
+    }
+
     /// The pointer `offset` elements further. A method (not field access), so that closures
     /// capture the whole `SendPtr` and not its non-`Send` field.
     pub(crate) fn at(self, offset: usize) -> *mut f32 {

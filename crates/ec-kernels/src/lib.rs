@@ -32,7 +32,7 @@ pub use adam::{AdamStep, adam_step, adam_step_reference};
 pub use attention::{attention, attention_reference};
 pub use conv::{conv2d, conv2d_reference};
 pub use group_norm::{group_norm, group_norm_reference};
-pub use linear::{linear, linear_reference};
+pub use linear::{PackedLinear, linear, linear_reference};
 pub use norm::{ln_modulate, ln_modulate_reference};
 pub use pad::{pad_replicate, pad_replicate_reference};
 pub use pointwise::{bias_gelu, bias_gelu_reference, gated_residual, gated_residual_reference};
@@ -41,4 +41,15 @@ pub use seeded::seeded_var_builder;
 /// Whether the fused kernels can run on `t` (f32 on the CPU).
 pub fn supported(t: &candle_core::Tensor) -> bool {
     t.device().is_cpu() && t.dtype() == candle_core::DType::F32
+}
+
+/// Runs `f` on a thread of rayon's pool (directly if already on one).
+///
+/// The kernels' parallel regions are short (tens of microseconds at batch 1): called from a
+/// thread outside the pool, each one hands its work over and puts the caller to sleep until
+/// it is done, and the futex round trips were a tenth of sampling. From a pool thread the
+/// caller works on its own region and no one sleeps. Wrap whole steps (a training step, a
+/// sampling loop) in it.
+pub fn on_pool<R: Send>(f: impl FnOnce() -> R + Send) -> R {
+    if rayon::current_thread_index().is_some() { f() } else { rayon::scope(|_| f()) }
 }

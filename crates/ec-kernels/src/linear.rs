@@ -9,7 +9,8 @@ use candle_core::{CpuStorage, CustomOp2, CustomOp3, Error, Layout, Result, Shape
 use rayon::prelude::*;
 
 use crate::cpu::{View, f32_slice, with_f32, written_by};
-use crate::sgemm::sgemm;
+use crate::sgemm::{prepack_transposed, sgemm, sgemm_prepacked};
+use std::sync::Arc;
 
 /// `x·Wᵀ (+ b)` over the last axis.
 ///
@@ -23,6 +24,59 @@ pub fn linear(x: &Tensor, w: &Tensor, b: Option<&Tensor>) -> Result<Tensor> {
     match b {
         Some(b) => x.apply_op3(&w, &b.contiguous()?, LinearOp),
         None => x.apply_op2(&w, LinearOp),
+    }
+}
+
+/// A Linear layer's weight packed once for inference: `forward` is [`linear`] without the
+/// per-call packing of `Wᵀ` (a tenth of sampling at batch 1) and **without a backward pass**
+/// (no gradient flows through it, to the input or the weight). For weights that no longer
+/// change, e.g. a loaded policy.
+#[derive(Debug, Clone)]
+pub struct PackedLinear {
+    w: Tensor,
+    b: Option<Tensor>,
+    packed: Option<Arc<Vec<f32>>>,
+}
+
+impl PackedLinear {
+    /// Packs `w [O, I]` (and keeps `b [O]`), f32 on the CPU.
+    pub fn new(w: &Tensor, b: Option<&Tensor>) -> Result<Self> {
+        let (o, i) = w.dims2()?;
+        if let Some(b) = b {
+            sizes(&Shape::from((1, i)), w.shape(), Some(b.shape()))?;
+        }
+        let wv = w.flatten_all()?.to_vec1::<f32>()?;
+        Ok(Self {
+            w: w.clone(),
+            b: b.cloned(),
+            packed: prepack_transposed(&wv, o, i).map(Arc::new),
+        })
+    }
+
+    /// `x·Wᵀ (+ b)` over the last axis, as [`linear`].
+    pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        let Some(packed) = &self.packed else {
+            return linear(x, &self.w, self.b.as_ref());
+        };
+        let (r, i, o) = sizes(x.shape(), self.w.shape(), self.b.as_ref().map(|b| b.shape()))?;
+        let x = x.contiguous()?;
+        let mut y = with_f32(&x, "packed linear input", |xs| {
+            // SAFETY: x is r × i; the packed Wᵀ is i × o; y is r × o, written whole.
+            Ok(unsafe {
+                written_by(r * o, |y| {
+                    sgemm_prepacked(r, o, i, View::rows(xs.as_ptr(), i), packed, y, o)
+                })
+            })
+        })?;
+        if let Some(b) = &self.b {
+            let b = b.to_vec1::<f32>()?;
+            y.par_chunks_mut(o * 64).for_each(|rows| {
+                for row in rows.chunks_exact_mut(o) {
+                    row.iter_mut().zip(&b).for_each(|(v, b)| *v += b);
+                }
+            });
+        }
+        Tensor::from_vec(y, out_shape(x.shape(), o), x.device())
     }
 }
 
@@ -260,6 +314,32 @@ mod tests {
     use super::*;
     use crate::test_util::{assert_close, uniform};
     use candle_core::Var;
+
+    #[test]
+    fn packed_weights_give_the_same_values_as_linear() -> Result<()> {
+        // Full and partial 32-column panels, depths across K blocks and not a multiple of 16.
+        for (lead, i, o) in
+            [(vec![3usize, 5], 7usize, 9usize), (vec![245], 256, 768), (vec![13], 300, 70)]
+        {
+            let mut xd = lead.clone();
+            xd.push(i);
+            let x = uniform(&xd, 11)?;
+            let w = uniform(&[o, i], 12)?;
+            let b = uniform(&[o], 13)?;
+            for bias in [Some(&b), None] {
+                let want = linear(&x, &w, bias)?;
+                let got = PackedLinear::new(&w, bias)?.forward(&x)?;
+                assert_eq!(got.dims(), want.dims());
+                // The same products in the same order: identical.
+                assert_eq!(
+                    got.flatten_all()?.to_vec1::<f32>()?,
+                    want.flatten_all()?.to_vec1::<f32>()?
+                );
+            }
+        }
+        assert!(PackedLinear::new(&uniform(&[4, 3], 1)?, Some(&uniform(&[5], 2)?)).is_err());
+        Ok(())
+    }
 
     #[test]
     fn matches_the_composed_reference_in_values_and_gradients() -> Result<()> {

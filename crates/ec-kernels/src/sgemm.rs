@@ -2,11 +2,11 @@
 //!
 //! The `gemm` crate candle uses has only AVX2/FMA kernels on stable Rust, and its packing and
 //! threading overheads dominate at the sizes of our models (a few hundred to a few thousand
-//! rows, K = 128–1024). This is the classic blocked algorithm (Goto/BLIS): B packed into
-//! 32-column panels per K block, A into 12-row panels, a 12 × 32 register tile (24 zmm
-//! accumulators) per micro-kernel call, parallel over blocks of rows. A stored
-//! transposed is read in place. Without AVX-512 it falls
-//! back to the `gemm` crate.
+//! rows, K = 128–1024). This is the blocked algorithm of Goto/BLIS: all of B packed up front
+//! into 32-column panels per K block of 128, a 12 × 32 register tile (24 zmm accumulators)
+//! per micro-kernel call reading A in place (only a last, partial 12-row panel is packed),
+//! one parallel region per product over blocks of rows. Without AVX-512 it falls back to the
+//! `gemm` crate.
 
 use rayon::prelude::*;
 
@@ -233,6 +233,44 @@ fn pack_a(a: View, i0: usize, mc: usize, k0: usize, kc: usize, out: &mut Vec<f32
     }
 }
 
+/// `B = Wᵀ` of a weight `W [n, k]` (row-major), packed once for [`sgemm_prepacked`]; `None`
+/// without AVX-512 (the fallback multiplies W directly).
+pub(crate) fn prepack_transposed(w: &[f32], n: usize, k: usize) -> Option<Vec<f32>> {
+    if m_kernel_available() && n > 0 && k > 0 {
+        let mut out = Vec::new();
+        pack_b(View::transposed(w.as_ptr(), k), k, n, &mut out, true);
+        Some(out)
+    } else {
+        None
+    }
+}
+
+fn m_kernel_available() -> bool {
+    cfg!(target_arch = "x86_64") && has_avx512()
+}
+
+/// `C[m × n] = A[m × k] · B` with B from [`prepack_transposed`].
+///
+/// # Safety
+/// As [`sgemm`] (with `accumulate == false`), `bp` packed for these `k`, `n`; AVX-512 present.
+pub(crate) unsafe fn sgemm_prepacked(
+    m: usize,
+    n: usize,
+    k: usize,
+    a: View,
+    bp: &[f32],
+    c: *mut f32,
+    ldc: usize,
+) {
+    #[cfg(target_arch = "x86_64")]
+    // SAFETY: forwarded contract.
+    unsafe {
+        avx512::sgemm_packed(m, n, k, a, bp, c, ldc, false, true)
+    };
+    #[cfg(not(target_arch = "x86_64"))]
+    unreachable!("prepacked weights exist only with the AVX-512 kernel ({m}, {n}, {k}, {ldc})");
+}
+
 thread_local! {
     /// Packing buffers kept per thread between calls: allocating and zeroing them anew was
     /// a twentieth of sampling at batch 1.
@@ -295,13 +333,34 @@ mod avx512 {
         accumulate: bool,
         parallel: bool,
     ) {
-        let c = CPtr(c);
         let mut bpack = take_buffer(&B_PACK);
         pack_b(b, k, n, &mut bpack, parallel);
+        // SAFETY: forwarded contract; bpack holds B packed for (k, n).
+        unsafe { sgemm_packed(m, n, k, a, &bpack, c, ldc, accumulate, parallel) };
+        B_PACK.with(|cell| cell.replace(bpack));
+    }
+
+    /// [`sgemm`] with B already packed by [`super::pack_b`] for these `k` and `n`.
+    ///
+    /// # Safety
+    /// As [`super::sgemm`]; `bp` must hold at least `k · ⌈n / 32⌉ · 32` packed values.
+    #[allow(clippy::too_many_arguments)]
+    pub(super) unsafe fn sgemm_packed(
+        m: usize,
+        n: usize,
+        k: usize,
+        a: View,
+        bp: &[f32],
+        c: *mut f32,
+        ldc: usize,
+        accumulate: bool,
+        parallel: bool,
+    ) {
+        let c = CPtr(c);
         let panels = n.div_ceil(NR);
+        assert!(bp.len() >= k * panels * NR, "packed B too short");
         let mcb = block_rows(m, parallel);
         let blocks = m.div_ceil(mcb);
-        let bp = &bpack;
         // One task per block of rows, through every K block: one parallel region per product.
         let run = |blk: usize, apack: &mut Vec<f32>| {
             let i0 = blk * mcb;
@@ -310,10 +369,12 @@ mod avx512 {
                 let kc = KC.min(k - k0);
                 let acc = accumulate || k0 > 0;
                 let bk = &bp[k0 * panels * NR..(k0 + kc) * panels * NR];
-                // A stored transposed (12 contiguous values per depth) is read in place, but
-                // for a last, partial panel, packed zero-padded so that the kernel never reads
-                // past A. Row-major A is packed: 12 rows a power-of-two stride apart alias in L1.
-                let full = if a.rs == 1 { mc / MR } else { 0 };
+                // A is read in place (either layout), but for a last, partial panel, packed
+                // zero-padded so that the kernel never reads past A. (Packing row-major A cost a
+                // tenth of sampling at batch 1, and with B packed in 128-deep panels the 12 row
+                // streams no longer thrash L1 even at power-of-two strides: measured equal or
+                // faster from 768³ to 1536³.)
+                let full = mc / MR;
                 if full * MR < mc {
                     pack_a(a, i0 + full * MR, mc - full * MR, k0, kc, apack);
                 }
@@ -357,7 +418,6 @@ mod avx512 {
             let mut ap = Reuse::new(&A_PACK);
             (0..blocks).for_each(|blk| run(blk, &mut ap.buf));
         }
-        B_PACK.with(|cell| cell.replace(bpack));
     }
 
     /// Writes the transpose of the 16 × 16 block at `src` (rows `ld_src` apart) to `dst` (rows

@@ -16,6 +16,7 @@ use crate::config::Config;
 use crate::layers::{
     INIT_STD, Kernels, LN_EPS, layer_norm, linear_gelu, linear_nd, linear_transformer, modulate,
 };
+use ec_kernels::PackedLinear;
 
 /// Full multi-head self-attention over all N·H tokens: no mask, no relative bias, q/k/v/proj
 /// without bias.
@@ -27,8 +28,9 @@ struct SelfAttention {
     proj: Linear,
     heads: usize,
     head_dim: usize,
-    /// `[3D, D]` q/k/v weights concatenated once, for inference ([`ParticleTransformer::freeze`]).
-    frozen_qkv: Option<Tensor>,
+    /// q/k/v as one `[3D, D]` weight and the output projection, packed once for inference
+    /// ([`ParticleTransformer::freeze`]).
+    frozen: Option<(PackedLinear, PackedLinear)>,
 }
 
 impl SelfAttention {
@@ -41,15 +43,15 @@ impl SelfAttention {
             proj: linear_transformer(d, d, false, vb.pp("proj"))?,
             heads: cfg.heads,
             head_dim: cfg.head_dim(),
-            frozen_qkv: None,
+            frozen: None,
         })
     }
 
-    fn qkv_weight(&self) -> Result<Tensor> {
-        match &self.frozen_qkv {
-            Some(w) => Ok(w.clone()),
-            None => Tensor::cat(&[self.query.weight(), self.key.weight(), self.value.weight()], 0),
-        }
+    fn freeze(&mut self) -> Result<()> {
+        let w_qkv = Tensor::cat(&[self.query.weight(), self.key.weight(), self.value.weight()], 0)?;
+        self.frozen =
+            Some((PackedLinear::new(&w_qkv, None)?, PackedLinear::new(self.proj.weight(), None)?));
+        Ok(())
     }
 
     /// # Shapes
@@ -82,7 +84,12 @@ impl SelfAttention {
     /// The same with one packed q/k/v matmul and the fused attention kernel.
     fn forward_fused(&self, x: &Tensor) -> Result<Tensor> {
         let (b, n, h, d) = x.dims4()?;
-        let w_qkv = self.qkv_weight()?; // [3D, D]
+        if let Some((qkv, proj)) = &self.frozen {
+            let qkv = qkv.forward(x)?.reshape((b, n * h, 3 * d))?; // [B, N·H, 3D]
+            let y = ec_kernels::attention(&qkv, self.heads)?; // [B, N·H, D]
+            return proj.forward(&y)?.reshape((b, n, h, d)); // [B, N, H, D]
+        }
+        let w_qkv = Tensor::cat(&[self.query.weight(), self.key.weight(), self.value.weight()], 0)?; // [3D, D]
         let qkv = ec_kernels::linear(x, &w_qkv, None)?.reshape((b, n * h, 3 * d))?; // [B, N·H, 3D]
         let y = ec_kernels::attention(&qkv, self.heads)?; // [B, N·H, D]
         ec_kernels::linear(&y, self.proj.weight(), None)?.reshape((b, n, h, d)) // [B, N, H, D]
@@ -94,6 +101,8 @@ impl SelfAttention {
 struct FeedForward {
     fc_1: Linear,
     proj: Linear,
+    /// `fc_1` without its bias (fused into the GELU), its bias, and `proj`, packed once.
+    frozen: Option<(PackedLinear, Tensor, PackedLinear)>,
 }
 
 impl FeedForward {
@@ -102,11 +111,28 @@ impl FeedForward {
         Ok(Self {
             fc_1: linear_transformer(d, 4 * d, true, vb.pp("fc_1"))?,
             proj: linear_transformer(4 * d, d, true, vb.pp("proj"))?,
+            frozen: None,
         })
+    }
+
+    fn freeze(&mut self) -> Result<()> {
+        let bias =
+            self.fc_1.bias().cloned().ok_or_else(|| candle_core::Error::Msg("fc_1 bias".into()))?;
+        self.frozen = Some((
+            PackedLinear::new(self.fc_1.weight(), None)?,
+            bias,
+            PackedLinear::new(self.proj.weight(), self.proj.bias())?,
+        ));
+        Ok(())
     }
 
     /// `[B, N, H, D] → [B, N, H, D]`.
     fn forward(&self, x: &Tensor, kernels: Kernels) -> Result<Tensor> {
+        if let Some((fc_1, bias, proj)) = &self.frozen
+            && kernels.fused_for(x)
+        {
+            return proj.forward(&ec_kernels::bias_gelu(&fc_1.forward(x)?, bias)?);
+        }
         linear_nd(&self.proj, &linear_gelu(&self.fc_1, x, kernels)?, kernels)
     }
 }
@@ -130,8 +156,8 @@ struct AdaLnBlock {
     /// gate_mlp
     scale_2: Linear,
     kernels: Kernels,
-    /// The six modulation weights `[6D, D]` and biases `[6D]` concatenated once, for inference.
-    frozen_mods: Option<(Tensor, Tensor)>,
+    /// The six modulations as one Linear `[6D, D]`, packed once for inference.
+    frozen_mods: Option<PackedLinear>,
 }
 
 impl AdaLnBlock {
@@ -154,9 +180,6 @@ impl AdaLnBlock {
 
     /// The six modulation Linears as one: weights `[6D, D]`, biases `[6D]`.
     fn modulation_weights(&self) -> Result<(Tensor, Tensor)> {
-        if let Some(wb) = &self.frozen_mods {
-            return Ok(wb.clone());
-        }
         let mods = [
             &self.gamma_1,
             &self.beta_1,
@@ -174,9 +197,10 @@ impl AdaLnBlock {
     }
 
     fn freeze(&mut self) -> Result<()> {
-        self.frozen_mods = Some(self.modulation_weights()?);
-        self.attn.frozen_qkv = Some(self.attn.qkv_weight()?);
-        Ok(())
+        let (w, b) = self.modulation_weights()?;
+        self.frozen_mods = Some(PackedLinear::new(&w, Some(&b))?);
+        self.attn.freeze()?;
+        self.mlp.freeze()
     }
 
     /// `x + gate_msa ⊙ Attn(modulate(LN(x)))`, then `x + gate_mlp ⊙ MLP(modulate(LN(x)))`.
@@ -205,8 +229,13 @@ impl AdaLnBlock {
     /// The same with the six modulations as one matmul and the fused kernels.
     fn forward_fused(&self, x: &Tensor, c: &Tensor) -> Result<Tensor> {
         let d = x.dim(3)?;
-        let (w_mod, b_mod) = self.modulation_weights()?;
-        let m = ec_kernels::linear(c, &w_mod, Some(&b_mod))?; // [B, H, 6D]
+        let m = match &self.frozen_mods {
+            Some(mods) => mods.forward(c)?,
+            None => {
+                let (w_mod, b_mod) = self.modulation_weights()?;
+                ec_kernels::linear(c, &w_mod, Some(&b_mod))?
+            }
+        }; // [B, H, 6D]
         let part = |k: usize| m.narrow(2, k * d, d)?.contiguous(); // [B, H, D]
         let [scale_msa, shift_msa, scale_mlp, shift_mlp, gate_msa, gate_mlp] =
             [part(0)?, part(1)?, part(2)?, part(3)?, part(4)?, part(5)?];
@@ -228,6 +257,8 @@ struct FinalLayer {
     gamma: Linear,
     beta: Linear,
     kernels: Kernels,
+    /// `gamma` and `beta` packed once for inference.
+    frozen: Option<(PackedLinear, PackedLinear)>,
 }
 
 impl FinalLayer {
@@ -237,13 +268,28 @@ impl FinalLayer {
             gamma: linear_transformer(d, d, true, vb.pp("gamma"))?,
             beta: linear_transformer(d, d, true, vb.pp("beta"))?,
             kernels,
+            frozen: None,
         })
+    }
+
+    fn freeze(&mut self) -> Result<()> {
+        self.frozen = Some((
+            PackedLinear::new(self.gamma.weight(), self.gamma.bias())?,
+            PackedLinear::new(self.beta.weight(), self.beta.bias())?,
+        ));
+        Ok(())
     }
 
     /// `x: [B, N, H, D]`, `c: [B, H, D]` → `[B, N, H, D]`.
     fn forward(&self, x: &Tensor, c: &Tensor) -> Result<Tensor> {
-        let scale = linear_nd(&self.gamma, c, self.kernels)?; // [B, H, D]
-        let shift = linear_nd(&self.beta, c, self.kernels)?; // [B, H, D]
+        let (scale, shift) = match &self.frozen {
+            Some((gamma, beta)) if self.kernels.fused_for(c) => {
+                (gamma.forward(c)?, beta.forward(c)?)
+            }
+            _ => {
+                (linear_nd(&self.gamma, c, self.kernels)?, linear_nd(&self.beta, c, self.kernels)?)
+            }
+        }; // [B, H, D] each
         if self.kernels.fused_for(x) {
             return ec_kernels::ln_modulate(x, &scale, &shift, LN_EPS as f32);
         }
@@ -261,6 +307,8 @@ pub(crate) struct ParticleTransformer {
     ln_f: FinalLayer,
     head: Linear,
     kernels: Kernels,
+    /// `head` packed once for inference.
+    frozen_head: Option<PackedLinear>,
 }
 
 impl ParticleTransformer {
@@ -280,6 +328,7 @@ impl ParticleTransformer {
             ln_f: FinalLayer::new(cfg, kernels, vb.pp("ln_f"))?,
             head: linear_transformer(d, d, false, vb.pp("head"))?,
             kernels,
+            frozen_head: None,
         })
     }
 
@@ -287,7 +336,10 @@ impl ParticleTransformer {
     /// weights must not change afterwards (training would leave the copies stale): for loaded
     /// policies only.
     pub(crate) fn freeze(&mut self) -> Result<()> {
-        self.blocks.iter_mut().try_for_each(AdaLnBlock::freeze)
+        self.blocks.iter_mut().try_for_each(AdaLnBlock::freeze)?;
+        self.ln_f.freeze()?;
+        self.frozen_head = Some(PackedLinear::new(self.head.weight(), None)?);
+        Ok(())
     }
 
     /// # Shapes
@@ -302,6 +354,9 @@ impl ParticleTransformer {
             x = block.forward(&x, c)?; // [B, N, H, D]
         }
         let x = self.ln_f.forward(&x, c)?; // [B, N, H, D]
-        linear_nd(&self.head, &x, self.kernels) // [B, N, H, D]
+        match &self.frozen_head {
+            Some(head) if self.kernels.fused_for(&x) => head.forward(&x),
+            _ => linear_nd(&self.head, &x, self.kernels), // [B, N, H, D]
+        }
     }
 }
