@@ -81,11 +81,10 @@ fn bench_conv(a: &BenchArgs) -> Result<()> {
         let mut h = x.clone();
         for (w, b) in &layers {
             h = if ours {
-                ec_kernels::conv2d(&h, w, Some(b), 2, 1)?
+                ec_kernels::relu(&ec_kernels::conv2d(&h, w, Some(b), 2, 1)?)?
             } else {
-                ec_kernels::conv2d_reference(&h, w, Some(b), 2, 1)?
-            }
-            .relu()?;
+                ec_kernels::conv2d_reference(&h, w, Some(b), 2, 1)?.relu()?
+            };
         }
         Ok(h)
     };

@@ -215,6 +215,7 @@ impl ConvBlock {
                 ec_kernels::group_norm(&y, w, b, *groups, 1e-4, true)?
             }
             Some((n, ..)) => n.forward(&y)?.relu()?,
+            None if self.kernels.fused_for(&y) => ec_kernels::relu(&y)?,
             None => y.relu()?,
         };
         if self.up { upsample2x(&y) } else { Ok(y) }
@@ -321,7 +322,7 @@ impl Mlp {
         for (i, l) in self.layers.iter().enumerate() {
             y = linear_forward(l, &y, self.kernels)?;
             if i + 1 < n || self.relu_last {
-                y = y.relu()?;
+                y = if self.kernels.fused_for(&y) { ec_kernels::relu(&y)? } else { y.relu()? };
             }
         }
         Ok(y)

@@ -10,8 +10,9 @@
 
 use candle_core::{CpuStorage, CustomOp2, CustomOp3, Error, Layout, Result, Shape, Tensor};
 use rayon::prelude::*;
+use std::sync::Mutex;
 
-use crate::cpu::{SendPtr, View, f32_slice, with_f32};
+use crate::cpu::{SendPtr, View, f32_slice, with_f32, written_by};
 use crate::sgemm::sgemm;
 
 /// `conv2d(x, w) + b` with zero padding `padding` and stride `stride` (dilation 1, groups 1).
@@ -28,7 +29,7 @@ pub fn conv2d(
     stride: usize,
     padding: usize,
 ) -> Result<Tensor> {
-    let op = Conv { stride, padding };
+    let op = ConvOp { conv: Conv { stride, padding }, cols: Mutex::new(None) };
     let (x, w) = (x.contiguous()?, w.contiguous()?);
     match b {
         Some(b) => x.apply_op3(&w, &b.contiguous()?, op),
@@ -55,6 +56,24 @@ pub fn conv2d_reference(
 struct Conv {
     stride: usize,
     padding: usize,
+}
+
+/// The op: the convolution and the unfolded input of its forward pass, which the backward
+/// pass reuses instead of unfolding the input again (the im2col was a fifth of a step).
+struct ConvOp {
+    conv: Conv,
+    cols: Mutex<Option<Vec<f32>>>,
+}
+
+impl ConvOp {
+    fn keep(&self, cols: Vec<f32>) -> Result<()> {
+        *self.cols.lock().map_err(|_| Error::Msg("conv2d: poisoned cache".into()))? = Some(cols);
+        Ok(())
+    }
+
+    fn take(&self) -> Result<Option<Vec<f32>>> {
+        Ok(self.cols.lock().map_err(|_| Error::Msg("conv2d: poisoned cache".into()))?.take())
+    }
 }
 
 /// Sizes of one call.
@@ -121,13 +140,15 @@ impl Geom {
         (lo.min(hi), hi)
     }
 
-    /// Unfolds one sample `[C, H, W]` into `cols [C·k·k, Ho·Wo]`.
-    fn im2col(&self, x: &[f32], cols: &mut [f32]) {
+    /// Unfolds one sample `[C, H, W]` into columns `off .. off + Ho·Wo` of `cols`, a
+    /// `[C·k·k, ld]` matrix (a group of samples side by side).
+    fn im2col(&self, x: &[f32], cols: &mut [f32], ld: usize, off: usize) {
         let (k, hw) = (self.k, self.hw_out());
         for c in 0..self.c {
             for i in 0..k {
                 for j in 0..k {
-                    let row = &mut cols[((c * k + i) * k + j) * hw..][..hw];
+                    let row = &mut cols[((c * k + i) * k + j) * ld + off..][..hw];
+                    let (lo, hi) = self.valid(j, self.w, self.wo);
                     for oy in 0..self.ho {
                         let dst = &mut row[oy * self.wo..(oy + 1) * self.wo];
                         let Some(y) = self.src(oy, i, self.h) else {
@@ -135,17 +156,22 @@ impl Geom {
                             continue;
                         };
                         let src = &x[(c * self.h + y) * self.w..][..self.w];
-                        let (lo, hi) = self.valid(j, self.w, self.wo);
                         dst[..lo].fill(0.0);
                         dst[hi..].fill(0.0);
                         let base = lo * self.s + j - self.p;
-                        if self.s == 1 {
-                            dst[lo..hi].copy_from_slice(&src[base..base + hi - lo]);
-                        } else {
-                            for (d, v) in
-                                dst[lo..hi].iter_mut().zip(src[base..].iter().step_by(self.s))
-                            {
-                                *d = *v;
+                        match self.s {
+                            1 => dst[lo..hi].copy_from_slice(&src[base..base + hi - lo]),
+                            2 => {
+                                for (t, d) in dst[lo..hi].iter_mut().enumerate() {
+                                    *d = src[base + 2 * t];
+                                }
+                            }
+                            s => {
+                                for (d, v) in
+                                    dst[lo..hi].iter_mut().zip(src[base..].iter().step_by(s))
+                                {
+                                    *d = *v;
+                                }
                             }
                         }
                     }
@@ -154,18 +180,19 @@ impl Geom {
         }
     }
 
-    /// Folds `cols [C·k·k, Ho·Wo]` back into one sample `[C, H, W]` (adding overlaps).
-    fn col2im(&self, cols: &[f32], x: &mut [f32]) {
+    /// Folds columns `off .. off + Ho·Wo` of `cols [C·k·k, ld]` back into one sample
+    /// `[C, H, W]` (adding overlaps); every element of `x` is written.
+    fn col2im(&self, cols: &[f32], ld: usize, off: usize, x: &mut [f32]) {
         x.fill(0.0);
         let (k, hw) = (self.k, self.hw_out());
         for c in 0..self.c {
             for i in 0..k {
                 for j in 0..k {
-                    let row = &cols[((c * k + i) * k + j) * hw..][..hw];
+                    let row = &cols[((c * k + i) * k + j) * ld + off..][..hw];
+                    let (lo, hi) = self.valid(j, self.w, self.wo);
                     for oy in 0..self.ho {
                         let Some(y) = self.src(oy, i, self.h) else { continue };
                         let dst = &mut x[(c * self.h + y) * self.w..][..self.w];
-                        let (lo, hi) = self.valid(j, self.w, self.wo);
                         let base = lo * self.s + j - self.p;
                         let src = &row[oy * self.wo + lo..oy * self.wo + hi];
                         for (d, v) in dst[base..].iter_mut().step_by(self.s).zip(src) {
@@ -176,120 +203,202 @@ impl Geom {
             }
         }
     }
+
+    /// Samples per product: small outputs are batched side by side so that every product has
+    /// at least ~256 columns (a 4 × 4 output alone fills half a 32-wide panel, and its weight
+    /// gradient would be a depth-16 product re-reading dW for every sample).
+    fn group(&self) -> usize {
+        256usize.div_ceil(self.hw_out().max(1)).clamp(1, self.b.max(1))
+    }
 }
 
-fn forward(x: &[f32], w: &[f32], bias: Option<&[f32]>, g: Geom) -> Vec<f32> {
+/// `(y, cols)`: the output and every sample's unfolded input, group after group (group `gi`
+/// of samples `b0..b1` at `ckk · b0 · hw`, as a `[ckk, (b1 − b0)·hw]` matrix).
+fn forward(x: &[f32], w: &[f32], bias: Option<&[f32]>, g: Geom) -> (Vec<f32>, Vec<f32>) {
     let (ckk, hw) = (g.ckk(), g.hw_out());
-    // Fewer samples than threads: parallelise inside the products instead.
-    let inner = g.b < rayon::current_num_threads();
-    let mut y = vec![0f32; g.b * g.o * hw];
-    y.par_chunks_mut(g.o * hw).enumerate().for_each_init(
-        || vec![0f32; ckk * hw],
-        |cols, (bi, yb)| {
-            g.im2col(&x[bi * g.x_len()..(bi + 1) * g.x_len()], cols);
-            // SAFETY: W is o × ckk, cols ckk × hw, yb o × hw.
-            unsafe {
-                sgemm(
-                    g.o,
-                    hw,
-                    ckk,
-                    View::rows(w.as_ptr(), ckk),
-                    View::rows(cols.as_ptr(), hw),
-                    yb.as_mut_ptr(),
-                    hw,
-                    false,
-                    inner,
-                )
-            };
-            if let Some(bias) = bias {
-                for (row, b) in yb.chunks_exact_mut(hw).zip(bias) {
-                    row.iter_mut().for_each(|v| *v += b);
-                }
-            }
-        },
-    );
-    y
+    let gs = g.group();
+    let groups = g.b.div_ceil(gs);
+    // Fewer groups than threads: parallelise inside the products instead.
+    let inner = groups < rayon::current_num_threads();
+    let y_len = g.o * hw;
+    let mut y = Vec::new();
+    // SAFETY: every group unfolds its samples whole into its part of the columns, and writes
+    // their outputs whole (the product with accumulate = false, directly or through `yg`).
+    let cols = unsafe {
+        written_by(ckk * g.b * hw, |cp| {
+            let cp = SendPtr::from_raw(cp);
+            y = written_by(g.b * y_len, |yp| {
+                let yp = SendPtr::from_raw(yp);
+                (0..groups).into_par_iter().for_each_init(Vec::new, |yg: &mut Vec<f32>, gi| {
+                    let (b0, b1) = (gi * gs, g.b.min((gi + 1) * gs));
+                    let ld = (b1 - b0) * hw;
+                    let cols = cp.at(ckk * b0 * hw);
+                    for bi in b0..b1 {
+                        let c = std::slice::from_raw_parts_mut(cols, ckk * ld);
+                        g.im2col(&x[bi * g.x_len()..(bi + 1) * g.x_len()], c, ld, (bi - b0) * hw);
+                    }
+                    // One sample: straight into y; a group: through `yg [O, ld]`.
+                    let direct = b1 - b0 == 1;
+                    let dst = if direct {
+                        yp.at(b0 * y_len)
+                    } else {
+                        yg.resize(g.o * ld, 0.0);
+                        yg.as_mut_ptr()
+                    };
+                    // W is o × ckk, cols ckk × ld, dst o × ld.
+                    sgemm(
+                        g.o,
+                        ld,
+                        ckk,
+                        View::rows(w.as_ptr(), ckk),
+                        View::rows(cols, ld),
+                        dst,
+                        ld,
+                        false,
+                        inner,
+                    );
+                    for bi in b0..b1 {
+                        // Sample bi's output is written by this group only.
+                        let yb = std::slice::from_raw_parts_mut(yp.at(bi * y_len), y_len);
+                        if !direct {
+                            for (oc, row) in yb.chunks_exact_mut(hw).enumerate() {
+                                row.copy_from_slice(&yg[oc * ld + (bi - b0) * hw..][..hw]);
+                            }
+                        }
+                        if let Some(bias) = bias {
+                            for (row, b) in yb.chunks_exact_mut(hw).zip(bias) {
+                                row.iter_mut().for_each(|v| *v += b);
+                            }
+                        }
+                    }
+                });
+            })
+        })
+    };
+    (y, cols)
 }
 
-/// Per-thread partial sums of the backward pass.
+/// Per-task partial sums of the backward pass.
 struct Partial {
     dw: Vec<f32>,
     db: Vec<f32>,
-    cols: Vec<f32>,
 }
 
+/// The gradients; `cached` is the forward pass's `cols` (unfolded again if `None`), used up.
 fn backward(
     x: &[f32],
     w: &[f32],
     dy: &[f32],
     g: Geom,
     with_bias: bool,
+    cached: Option<Vec<f32>>,
 ) -> (Vec<f32>, Vec<f32>, Option<Vec<f32>>) {
     let (ckk, hw) = (g.ckk(), g.hw_out());
-    let inner = g.b < rayon::current_num_threads();
-    let mut dx = vec![0f32; g.b * g.x_len()];
-    let dx_ptr = SendPtr::new(&mut dx);
-    // Samples in fixed contiguous groups: each group accumulates its samples in order, and the
-    // groups' partial sums are added in group order, so the weight and bias gradients do not
-    // depend on how rayon schedules the groups.
-    let groups = g.b.min(8);
-    let per = g.b.div_ceil(groups.max(1)).max(1);
-    let parts: Vec<Partial> = (0..g.b.div_ceil(per))
-        .into_par_iter()
-        .map(|gi| {
-            let mut pt = Partial {
-                dw: vec![0f32; g.o * ckk],
-                db: vec![0f32; g.o],
-                cols: vec![0f32; ckk * hw],
-            };
-            for bi in gi * per..g.b.min((gi + 1) * per) {
-                let dyb = &dy[bi * g.o * hw..(bi + 1) * g.o * hw];
-                g.im2col(&x[bi * g.x_len()..(bi + 1) * g.x_len()], &mut pt.cols);
-                // SAFETY: dy_b is o × hw, colsᵀ hw × ckk, dW o × ckk; then Wᵀ ckk × o,
-                // dy_b o × hw into cols (reused as dcols) ckk × hw.
-                unsafe {
-                    sgemm(
-                        g.o,
-                        ckk,
-                        hw,
-                        View::rows(dyb.as_ptr(), hw),
-                        View::transposed(pt.cols.as_ptr(), hw),
-                        pt.dw.as_mut_ptr(),
-                        ckk,
-                        true,
-                        inner,
-                    );
-                    sgemm(
-                        ckk,
-                        hw,
-                        g.o,
-                        View::transposed(w.as_ptr(), ckk),
-                        View::rows(dyb.as_ptr(), hw),
-                        pt.cols.as_mut_ptr(),
-                        hw,
-                        false,
-                        inner,
-                    );
-                }
-                // SAFETY: sample bi's slice of dx is written by this task only.
-                let dxb =
-                    unsafe { std::slice::from_raw_parts_mut(dx_ptr.at(bi * g.x_len()), g.x_len()) };
-                g.col2im(&pt.cols, dxb);
-                if with_bias {
-                    for (d, row) in pt.db.iter_mut().zip(dyb.chunks_exact(hw)) {
-                        *d += row.iter().sum::<f32>();
+    let gs = g.group();
+    let groups = g.b.div_ceil(gs);
+    let y_len = g.o * hw;
+    // Groups of samples in fixed contiguous runs per task: each task accumulates its groups
+    // in order, and the tasks' partial sums are added in task order, so the weight and bias
+    // gradients do not depend on how rayon schedules the tasks.
+    let tasks = groups.min(8);
+    let per = groups.div_ceil(tasks.max(1)).max(1);
+    let inner = tasks < rayon::current_num_threads();
+    let mut dw_db = None;
+    let have_cols = cached.as_ref().is_some_and(|c| c.len() == ckk * g.b * hw);
+    let mut all_cols = match cached {
+        Some(c) if have_cols => c,
+        _ => Vec::new(),
+    };
+    let cp = SendPtr::new(&mut all_cols);
+    // SAFETY: every sample's dx is written whole by `col2im`.
+    let dx = unsafe {
+        written_by(g.b * g.x_len(), |dx| {
+            let dx = SendPtr::from_raw(dx);
+            let parts: Vec<Partial> = (0..groups.div_ceil(per))
+                .into_par_iter()
+                .map(|ti| {
+                    let mut pt = Partial { dw: vec![0f32; g.o * ckk], db: vec![0f32; g.o] };
+                    let (mut own, mut dyg) = (Vec::new(), Vec::new());
+                    for gi in ti * per..groups.min((ti + 1) * per) {
+                        let (b0, b1) = (gi * gs, g.b.min((gi + 1) * gs));
+                        let ld = (b1 - b0) * hw;
+                        // The group's columns from the forward pass (this task's part of the
+                        // cache only), or unfolded again.
+                        let cols: &mut [f32] = if have_cols {
+                            std::slice::from_raw_parts_mut(cp.at(ckk * b0 * hw), ckk * ld)
+                        } else {
+                            own.resize(ckk * ld, 0.0);
+                            for bi in b0..b1 {
+                                g.im2col(
+                                    &x[bi * g.x_len()..(bi + 1) * g.x_len()],
+                                    &mut own,
+                                    ld,
+                                    (bi - b0) * hw,
+                                );
+                            }
+                            &mut own
+                        };
+                        // dy of the group as [O, ld] (one sample: in place).
+                        let dyp = if b1 - b0 == 1 {
+                            dy[b0 * y_len..].as_ptr()
+                        } else {
+                            dyg.resize(g.o * ld, 0.0);
+                            for bi in b0..b1 {
+                                let dyb = &dy[bi * y_len..(bi + 1) * y_len];
+                                for (oc, row) in dyb.chunks_exact(hw).enumerate() {
+                                    dyg[oc * ld + (bi - b0) * hw..][..hw].copy_from_slice(row);
+                                }
+                            }
+                            dyg.as_ptr()
+                        };
+                        // dW += dy_g·colsᵀ (o × ckk, depth ld); then dcols = Wᵀ·dy_g (ckk × ld)
+                        // into cols.
+                        sgemm(
+                            g.o,
+                            ckk,
+                            ld,
+                            View::rows(dyp, ld),
+                            View::transposed(cols.as_ptr(), ld),
+                            pt.dw.as_mut_ptr(),
+                            ckk,
+                            true,
+                            inner,
+                        );
+                        sgemm(
+                            ckk,
+                            ld,
+                            g.o,
+                            View::transposed(w.as_ptr(), ckk),
+                            View::rows(dyp, ld),
+                            cols.as_mut_ptr(),
+                            ld,
+                            false,
+                            inner,
+                        );
+                        for bi in b0..b1 {
+                            // SAFETY: sample bi's slice of dx is written by this task only.
+                            let dxb =
+                                std::slice::from_raw_parts_mut(dx.at(bi * g.x_len()), g.x_len());
+                            g.col2im(cols, ld, (bi - b0) * hw, dxb);
+                            if with_bias {
+                                let dyb = &dy[bi * y_len..(bi + 1) * y_len];
+                                for (d, row) in pt.db.iter_mut().zip(dyb.chunks_exact(hw)) {
+                                    *d += row.iter().sum::<f32>();
+                                }
+                            }
+                        }
                     }
-                }
-            }
-            pt
+                    pt
+                })
+                .collect();
+            dw_db = parts.into_iter().reduce(|mut a, b| {
+                a.dw.iter_mut().zip(&b.dw).for_each(|(x, y)| *x += y);
+                a.db.iter_mut().zip(&b.db).for_each(|(x, y)| *x += y);
+                a
+            });
         })
-        .collect();
-    let part = parts.into_iter().reduce(|mut a, b| {
-        a.dw.iter_mut().zip(&b.dw).for_each(|(x, y)| *x += y);
-        a.db.iter_mut().zip(&b.db).for_each(|(x, y)| *x += y);
-        a
-    });
-    let (dw, db) = match part {
+    };
+    let (dw, db) = match dw_db {
         Some(p) => (p.dw, p.db),
         None => (vec![0f32; g.o * ckk], vec![0f32; g.o]),
     };
@@ -297,16 +406,17 @@ fn backward(
 }
 
 fn grads(
-    op: Conv,
+    op: &ConvOp,
     x: &Tensor,
     w: &Tensor,
     grad: &Tensor,
     with_bias: bool,
 ) -> Result<(Tensor, Tensor, Option<Tensor>)> {
-    let g = Geom::new(x.shape(), w.shape(), None, op)?;
+    let g = Geom::new(x.shape(), w.shape(), None, op.conv)?;
+    let cached = op.take()?;
     let (dx, dw, db) = with_f32(x, "conv2d x", |xs| {
         with_f32(w, "conv2d weight", |ws| {
-            with_f32(grad, "conv2d gradient", |dy| Ok(backward(xs, ws, dy, g, with_bias)))
+            with_f32(grad, "conv2d gradient", |dy| Ok(backward(xs, ws, dy, g, with_bias, cached)))
         })
     })?;
     let dev = x.device();
@@ -314,7 +424,7 @@ fn grads(
     Ok((Tensor::from_vec(dx, x.shape(), dev)?, Tensor::from_vec(dw, w.shape(), dev)?, db))
 }
 
-impl CustomOp2 for Conv {
+impl CustomOp2 for ConvOp {
     fn name(&self) -> &'static str {
         "ec-conv2d"
     }
@@ -326,9 +436,10 @@ impl CustomOp2 for Conv {
         s2: &CpuStorage,
         l2: &Layout,
     ) -> Result<(CpuStorage, Shape)> {
-        let g = Geom::new(l1.shape(), l2.shape(), None, *self)?;
-        let y =
+        let g = Geom::new(l1.shape(), l2.shape(), None, self.conv)?;
+        let (y, cols) =
             forward(f32_slice(s1, l1, "conv2d x")?, f32_slice(s2, l2, "conv2d weight")?, None, g);
+        self.keep(cols)?;
         Ok((CpuStorage::F32(y), Shape::from((g.b, g.o, g.ho, g.wo))))
     }
 
@@ -339,12 +450,12 @@ impl CustomOp2 for Conv {
         _res: &Tensor,
         grad: &Tensor,
     ) -> Result<(Option<Tensor>, Option<Tensor>)> {
-        let (dx, dw, _) = grads(*self, x, w, grad, false)?;
+        let (dx, dw, _) = grads(self, x, w, grad, false)?;
         Ok((Some(dx), Some(dw)))
     }
 }
 
-impl CustomOp3 for Conv {
+impl CustomOp3 for ConvOp {
     fn name(&self) -> &'static str {
         "ec-conv2d-bias"
     }
@@ -358,13 +469,14 @@ impl CustomOp3 for Conv {
         s3: &CpuStorage,
         l3: &Layout,
     ) -> Result<(CpuStorage, Shape)> {
-        let g = Geom::new(l1.shape(), l2.shape(), Some(l3.shape()), *self)?;
-        let y = forward(
+        let g = Geom::new(l1.shape(), l2.shape(), Some(l3.shape()), self.conv)?;
+        let (y, cols) = forward(
             f32_slice(s1, l1, "conv2d x")?,
             f32_slice(s2, l2, "conv2d weight")?,
             Some(f32_slice(s3, l3, "conv2d bias")?),
             g,
         );
+        self.keep(cols)?;
         Ok((CpuStorage::F32(y), Shape::from((g.b, g.o, g.ho, g.wo))))
     }
 
@@ -376,7 +488,7 @@ impl CustomOp3 for Conv {
         _res: &Tensor,
         grad: &Tensor,
     ) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
-        let (dx, dw, db) = grads(*self, x, w, grad, true)?;
+        let (dx, dw, db) = grads(self, x, w, grad, true)?;
         Ok((Some(dx), Some(dw), db))
     }
 }
@@ -397,6 +509,8 @@ mod tests {
             (3, 2, 7, 7, 5, 3, 1, 0),
             (1, 4, 6, 5, 3, 1, 1, 0),
             (2, 1, 8, 8, 2, 4, 2, 1),
+            // 8 × 8 outputs: groups of 4 samples, the last one partial.
+            (6, 2, 8, 8, 3, 3, 1, 1),
         ] {
             let x = Var::from_tensor(&uniform(&[b, c, h, w], 1)?)?;
             let wt = Var::from_tensor(&uniform(&[o, c, k, k], 2)?)?;

@@ -35,7 +35,9 @@ pub use group_norm::{group_norm, group_norm_reference};
 pub use linear::{PackedLinear, linear, linear_reference};
 pub use norm::{ln_modulate, ln_modulate_reference};
 pub use pad::{pad_replicate, pad_replicate_reference};
-pub use pointwise::{bias_gelu, bias_gelu_reference, gated_residual, gated_residual_reference};
+pub use pointwise::{
+    bias_gelu, bias_gelu_reference, gated_residual, gated_residual_reference, relu, relu_reference,
+};
 pub use seeded::seeded_var_builder;
 
 /// Whether the fused kernels can run on `t` (f32 on the CPU).

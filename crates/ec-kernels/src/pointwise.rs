@@ -2,7 +2,9 @@
 //! `x + gate ⊙ y` of AdaLN. Each is one parallel pass forward and one backward, where the
 //! composed candle ops take three to six mostly single-threaded passes.
 
-use candle_core::{CpuStorage, CustomOp2, CustomOp3, Error, Layout, Result, Shape, Tensor};
+use candle_core::{
+    CpuStorage, CustomOp1, CustomOp2, CustomOp3, Error, Layout, Result, Shape, Tensor,
+};
 use rayon::prelude::*;
 
 use crate::cpu::{SendPtr, f32_slice, with_f32};
@@ -300,11 +302,75 @@ impl CustomOp3 for GatedResidual {
     }
 }
 
+/// `max(x, 0)`, one parallel pass each way (candle's `relu` runs single-threaded, and its
+/// backward pass is a comparison, a cast and a product).
+pub fn relu(x: &Tensor) -> Result<Tensor> {
+    x.contiguous()?.apply_op1(Relu)
+}
+
+/// The same with candle's `relu`.
+pub fn relu_reference(x: &Tensor) -> Result<Tensor> {
+    x.relu()
+}
+
+struct Relu;
+
+/// Elements per rayon task of [`relu`].
+const RELU_CHUNK: usize = 1 << 14;
+
+impl CustomOp1 for Relu {
+    fn name(&self) -> &'static str {
+        "ec-relu"
+    }
+
+    fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> Result<(CpuStorage, Shape)> {
+        let x = f32_slice(s, l, "relu x")?;
+        let mut out = vec![0f32; x.len()];
+        out.par_chunks_mut(RELU_CHUNK).zip(x.par_chunks(RELU_CHUNK)).for_each(|(o, x)| {
+            o.iter_mut().zip(x).for_each(|(o, &v)| *o = v.max(0.0));
+        });
+        Ok((CpuStorage::F32(out), l.shape().clone()))
+    }
+
+    fn bwd(&self, _x: &Tensor, res: &Tensor, grad: &Tensor) -> Result<Option<Tensor>> {
+        // The gradient passes where the output is positive (x > 0), as candle's relu.
+        let dx = with_f32(res, "relu output", |y| {
+            with_f32(grad, "relu gradient", |dy| {
+                let mut dx = vec![0f32; y.len()];
+                dx.par_chunks_mut(RELU_CHUNK)
+                    .zip(y.par_chunks(RELU_CHUNK).zip(dy.par_chunks(RELU_CHUNK)))
+                    .for_each(|(d, (y, g))| {
+                        d.iter_mut()
+                            .zip(y.iter().zip(g))
+                            .for_each(|(d, (&y, &g))| *d = if y > 0.0 { g } else { 0.0 });
+                    });
+                Ok(dx)
+            })
+        })?;
+        Ok(Some(Tensor::from_vec(dx, res.shape(), res.device())?))
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
     use crate::test_util::{assert_close, uniform};
     use candle_core::Var;
+
+    #[test]
+    fn relu_matches_candle_in_values_and_gradients() -> Result<()> {
+        let x = candle_core::Var::from_tensor(&uniform(&[3, 70_000], 5)?)?;
+        let g = uniform(&[3, 70_000], 6)?;
+        let run = |fused: bool| -> Result<(Tensor, Tensor)> {
+            let y = if fused { relu(&x)? } else { relu_reference(&x)? };
+            let grads = (&y * &g)?.sum_all()?.backward()?;
+            Ok((y, grads.get(x.as_tensor()).expect("gradient").clone()))
+        };
+        let ((y1, d1), (y2, d2)) = (run(true)?, run(false)?);
+        assert_eq!(y1.flatten_all()?.to_vec1::<f32>()?, y2.flatten_all()?.to_vec1::<f32>()?);
+        assert_eq!(d1.flatten_all()?.to_vec1::<f32>()?, d2.flatten_all()?.to_vec1::<f32>()?);
+        Ok(())
+    }
 
     #[test]
     fn gelu_matches_known_values() {
