@@ -23,6 +23,9 @@ pub enum BenchWhat {
     /// ReLU, loss mean(y²), batch 32) at 64 and 128 px: forward and forward + backward, with
     /// our kernels or (`--kernels reference`) candle's conv2d.
     Conv,
+    /// DLP: training step (forward + backward + Adam, the preset's batch, normal phase) and
+    /// deterministic encoding throughput, at the CPU (64 px) and paper (128 px) presets.
+    Dlp,
 }
 
 #[derive(Args, Debug)]
@@ -146,7 +149,60 @@ pub fn bench(a: BenchArgs) -> Result<()> {
         BenchWhat::Denoiser => bench_denoiser(&a),
         BenchWhat::Kitchen => crate::kitchen::bench(&a),
         BenchWhat::Conv => bench_conv(&a),
+        BenchWhat::Dlp => bench_dlp(&a),
     }
+}
+
+fn bench_dlp(a: &BenchArgs) -> Result<()> {
+    use candle_core::Device;
+    let iters = a.steps.clamp(1, 20);
+    let dev = Device::Cpu;
+    let mut rows = Vec::new();
+    for preset in ["cpu", "paper"] {
+        let mut cfg = ec_dlp::Config::preset(preset).map_err(anyhow::Error::msg)?;
+        // Straight to the normal phase (no warm-up glimpse reconstruction, no noise).
+        (cfg.warmup_epochs, cfg.noisy_epochs, cfg.warmup_steps, cfg.noisy_steps) =
+            (0, 0, None, None);
+        let (vm, model) = ec_dlp::train::new_model(&cfg, 0, &dev)?;
+        let mut trainer = ec_dlp::train::Trainer::new(&cfg, &vm, 0)?;
+        let r = cfg.image_size;
+        let x = seeded_uniform(&[cfg.batch, 3, r, r], 1.0, 5)?.affine(0.5, 0.5)?;
+        let train_s = median_seconds(iters, || {
+            trainer.train_step(&model, &x)?;
+            Ok(())
+        })?;
+        let enc_s = median_seconds(iters, || {
+            std::hint::black_box(ec_kernels::on_pool(|| model.encode(&x))?);
+            Ok(())
+        })?;
+        rows.push(serde_json::json!({
+            "preset": preset, "image_size": r, "batch": cfg.batch,
+            "params": vm.all_vars().iter().map(|v| v.elem_count()).sum::<usize>(),
+            "train_step_s": train_s, "encode_images_per_s": cfg.batch as f64 / enc_s,
+            "threads": rayon::current_num_threads(),
+        }));
+    }
+    if a.json {
+        println!("{}", serde_json::to_string_pretty(&rows)?);
+    } else {
+        println!("DLP (normal phase), random images");
+        println!(
+            "{:<7} {:>5} {:>6} {:>10} {:>14} {:>16}",
+            "preset", "px", "batch", "params", "train step s", "encode images/s"
+        );
+        for r in &rows {
+            println!(
+                "{:<7} {:>5} {:>6} {:>10} {:>14.3} {:>16.1}",
+                r["preset"].as_str().unwrap_or("?"),
+                r["image_size"].as_u64().unwrap_or(0),
+                r["batch"].as_u64().unwrap_or(0),
+                r["params"].as_u64().unwrap_or(0),
+                r["train_step_s"].as_f64().unwrap_or(0.0),
+                r["encode_images_per_s"].as_f64().unwrap_or(0.0)
+            );
+        }
+    }
+    Ok(())
 }
 
 fn bench_env(a: &BenchArgs) -> Result<()> {

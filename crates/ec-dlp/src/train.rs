@@ -217,6 +217,11 @@ impl Trainer {
     /// One optimiser step on images `x` `[B, 3, R, R]`. Stops with an error (and no update)
     /// on a non-finite loss.
     pub fn train_step(&mut self, model: &Dlp, x: &Tensor) -> Result<StepLog> {
+        // On rayon's pool: the kernels' many short parallel regions then cost no wake-ups.
+        ec_kernels::on_pool(|| self.train_step_here(model, x))
+    }
+
+    fn train_step_here(&mut self, model: &Dlp, x: &Tensor) -> Result<StepLog> {
         let phase = self.phase();
         let out = model.forward(x, phase, Some(&mut self.rng))?;
         let loss = elbo(&self.cfg, x, &out, phase)?;

@@ -66,8 +66,8 @@ struct ConvOp {
 }
 
 impl ConvOp {
-    fn keep(&self, cols: Vec<f32>) -> Result<()> {
-        *self.cols.lock().map_err(|_| Error::Msg("conv2d: poisoned cache".into()))? = Some(cols);
+    fn keep(&self, cols: Option<Vec<f32>>) -> Result<()> {
+        *self.cols.lock().map_err(|_| Error::Msg("conv2d: poisoned cache".into()))? = cols;
         Ok(())
     }
 
@@ -212,70 +212,104 @@ impl Geom {
     }
 }
 
-/// `(y, cols)`: the output and every sample's unfolded input, group after group (group `gi`
-/// of samples `b0..b1` at `ckk · b0 · hw`, as a `[ckk, (b1 − b0)·hw]` matrix).
-fn forward(x: &[f32], w: &[f32], bias: Option<&[f32]>, g: Geom) -> (Vec<f32>, Vec<f32>) {
+/// Largest unfolded input (values) a convolution keeps for its backward pass: 64 MB. Above it
+/// (DLP's full-resolution layers at the paper preset: ~1 GB each) the backward pass unfolds
+/// again rather than holding every layer's columns at once.
+const KEEP_COLS: usize = 16 << 20;
+
+/// `(y, cols)`: the output and, if at most [`KEEP_COLS`] values, every sample's unfolded
+/// input, group after group (group `gi` of samples `b0..b1` at `ckk · b0 · hw`, as a
+/// `[ckk, (b1 − b0)·hw]` matrix).
+fn forward(
+    x: &[f32],
+    w: &[f32],
+    bias: Option<&[f32]>,
+    g: Geom,
+    keep_limit: usize,
+) -> (Vec<f32>, Option<Vec<f32>>) {
     let (ckk, hw) = (g.ckk(), g.hw_out());
     let gs = g.group();
     let groups = g.b.div_ceil(gs);
     // Fewer groups than threads: parallelise inside the products instead.
     let inner = groups < rayon::current_num_threads();
     let y_len = g.o * hw;
+    let keep = ckk * g.b * hw <= keep_limit;
     let mut y = Vec::new();
-    // SAFETY: every group unfolds its samples whole into its part of the columns, and writes
-    // their outputs whole (the product with accumulate = false, directly or through `yg`).
-    let cols = unsafe {
-        written_by(ckk * g.b * hw, |cp| {
-            let cp = SendPtr::from_raw(cp);
-            y = written_by(g.b * y_len, |yp| {
-                let yp = SendPtr::from_raw(yp);
-                (0..groups).into_par_iter().for_each_init(Vec::new, |yg: &mut Vec<f32>, gi| {
-                    let (b0, b1) = (gi * gs, g.b.min((gi + 1) * gs));
-                    let ld = (b1 - b0) * hw;
-                    let cols = cp.at(ckk * b0 * hw);
-                    for bi in b0..b1 {
-                        let c = std::slice::from_raw_parts_mut(cols, ckk * ld);
-                        g.im2col(&x[bi * g.x_len()..(bi + 1) * g.x_len()], c, ld, (bi - b0) * hw);
-                    }
-                    // One sample: straight into y; a group: through `yg [O, ld]`.
-                    let direct = b1 - b0 == 1;
-                    let dst = if direct {
-                        yp.at(b0 * y_len)
-                    } else {
-                        yg.resize(g.o * ld, 0.0);
-                        yg.as_mut_ptr()
-                    };
-                    // W is o × ckk, cols ckk × ld, dst o × ld.
-                    sgemm(
-                        g.o,
-                        ld,
-                        ckk,
-                        View::rows(w.as_ptr(), ckk),
-                        View::rows(cols, ld),
-                        dst,
-                        ld,
-                        false,
-                        inner,
-                    );
-                    for bi in b0..b1 {
-                        // Sample bi's output is written by this group only.
-                        let yb = std::slice::from_raw_parts_mut(yp.at(bi * y_len), y_len);
-                        if !direct {
-                            for (oc, row) in yb.chunks_exact_mut(hw).enumerate() {
-                                row.copy_from_slice(&yg[oc * ld + (bi - b0) * hw..][..hw]);
-                            }
-                        }
-                        if let Some(bias) = bias {
-                            for (row, b) in yb.chunks_exact_mut(hw).zip(bias) {
-                                row.iter_mut().for_each(|v| *v += b);
-                            }
-                        }
-                    }
-                });
-            })
-        })
+    let mut kept = Vec::new();
+    // One group: unfold (into the kept columns or a buffer of the task), multiply, scatter.
+    // SAFETY (of the callers below): every group unfolds its samples whole into its columns,
+    // and writes their outputs whole (the product with accumulate = false, directly or
+    // through `yg`); groups touch disjoint parts of both.
+    let run = |gi: usize,
+               cp: Option<SendPtr>,
+               yp: SendPtr,
+               own: &mut Vec<f32>,
+               yg: &mut Vec<f32>| unsafe {
+        let (b0, b1) = (gi * gs, g.b.min((gi + 1) * gs));
+        let ld = (b1 - b0) * hw;
+        let cols = match cp {
+            Some(cp) => std::slice::from_raw_parts_mut(cp.at(ckk * b0 * hw), ckk * ld),
+            None => {
+                own.resize(ckk * ld, 0.0);
+                &mut own[..ckk * ld]
+            }
+        };
+        for bi in b0..b1 {
+            g.im2col(&x[bi * g.x_len()..(bi + 1) * g.x_len()], cols, ld, (bi - b0) * hw);
+        }
+        // One sample: straight into y; a group: through `yg [O, ld]`.
+        let direct = b1 - b0 == 1;
+        let dst = if direct {
+            yp.at(b0 * y_len)
+        } else {
+            yg.resize(g.o * ld, 0.0);
+            yg.as_mut_ptr()
+        };
+        // W is o × ckk, cols ckk × ld, dst o × ld.
+        sgemm(
+            g.o,
+            ld,
+            ckk,
+            View::rows(w.as_ptr(), ckk),
+            View::rows(cols.as_ptr(), ld),
+            dst,
+            ld,
+            false,
+            inner,
+        );
+        for bi in b0..b1 {
+            let yb = std::slice::from_raw_parts_mut(yp.at(bi * y_len), y_len);
+            if !direct {
+                for (oc, row) in yb.chunks_exact_mut(hw).enumerate() {
+                    row.copy_from_slice(&yg[oc * ld + (bi - b0) * hw..][..hw]);
+                }
+            }
+            if let Some(bias) = bias {
+                for (row, b) in yb.chunks_exact_mut(hw).zip(bias) {
+                    row.iter_mut().for_each(|v| *v += b);
+                }
+            }
+        }
     };
-    (y, cols)
+    let all = |cp: Option<SendPtr>, yp: SendPtr| {
+        (0..groups).into_par_iter().for_each_init(
+            || (Vec::new(), Vec::new()),
+            |(own, yg): &mut (Vec<f32>, Vec<f32>), gi| run(gi, cp, yp, own, yg),
+        );
+    };
+    // SAFETY: see `run`.
+    unsafe {
+        if keep {
+            kept = written_by(ckk * g.b * hw, |cp| {
+                y = written_by(g.b * y_len, |yp| {
+                    all(Some(SendPtr::from_raw(cp)), SendPtr::from_raw(yp))
+                });
+            });
+        } else {
+            y = written_by(g.b * y_len, |yp| all(None, SendPtr::from_raw(yp)));
+        }
+    }
+    (y, keep.then_some(kept))
 }
 
 /// Per-task partial sums of the backward pass.
@@ -437,8 +471,13 @@ impl CustomOp2 for ConvOp {
         l2: &Layout,
     ) -> Result<(CpuStorage, Shape)> {
         let g = Geom::new(l1.shape(), l2.shape(), None, self.conv)?;
-        let (y, cols) =
-            forward(f32_slice(s1, l1, "conv2d x")?, f32_slice(s2, l2, "conv2d weight")?, None, g);
+        let (y, cols) = forward(
+            f32_slice(s1, l1, "conv2d x")?,
+            f32_slice(s2, l2, "conv2d weight")?,
+            None,
+            g,
+            KEEP_COLS,
+        );
         self.keep(cols)?;
         Ok((CpuStorage::F32(y), Shape::from((g.b, g.o, g.ho, g.wo))))
     }
@@ -475,6 +514,7 @@ impl CustomOp3 for ConvOp {
             f32_slice(s2, l2, "conv2d weight")?,
             Some(f32_slice(s3, l3, "conv2d bias")?),
             g,
+            KEEP_COLS,
         );
         self.keep(cols)?;
         Ok((CpuStorage::F32(y), Shape::from((g.b, g.o, g.ho, g.wo))))
@@ -498,6 +538,26 @@ mod tests {
     use super::*;
     use crate::test_util::{assert_close, uniform};
     use candle_core::Var;
+
+    #[test]
+    fn unfolding_again_in_the_backward_pass_gives_the_same_gradients() -> Result<()> {
+        let (x, w, b) = (uniform(&[6, 2, 8, 8], 1)?, uniform(&[3, 2, 3, 3], 2)?, uniform(&[3], 3)?);
+        let g = Geom::new(x.shape(), w.shape(), Some(b.shape()), Conv { stride: 1, padding: 1 })?;
+        let (xs, ws, bs) = (
+            x.flatten_all()?.to_vec1::<f32>()?,
+            w.flatten_all()?.to_vec1::<f32>()?,
+            b.to_vec1::<f32>()?,
+        );
+        let dy = uniform(&[6, 3, 8, 8], 4)?.flatten_all()?.to_vec1::<f32>()?;
+        let (y_kept, kept) = forward(&xs, &ws, Some(&bs), g, usize::MAX);
+        let (y_lean, none) = forward(&xs, &ws, Some(&bs), g, 0);
+        assert!(kept.is_some() && none.is_none());
+        assert_eq!(y_kept, y_lean);
+        let a = backward(&xs, &ws, &dy, g, true, kept);
+        let b = backward(&xs, &ws, &dy, g, true, None);
+        assert_eq!((a.0, a.1, a.2), (b.0, b.1, b.2));
+        Ok(())
+    }
 
     #[test]
     fn matches_candle_conv2d_in_values_and_gradients() -> Result<()> {
