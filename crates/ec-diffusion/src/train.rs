@@ -382,6 +382,31 @@ mod tests {
     }
 
     #[test]
+    fn fused_kernels_train_like_the_reference_ops() {
+        // Issue "Fast CPU training": a seeded tiny run gives the same losses with the fused
+        // kernels as with the composed candle ops (to float tolerance: sums run in another
+        // order).
+        let s = setup();
+        let run = |kernels: ec_transformer::Kernels| -> Vec<f32> {
+            let vm = VarMap::new();
+            let vb = seeded_var_builder(&vm, 5, DType::F32, &Device::Cpu);
+            let net = Denoiser::with_kernels(&s.net_cfg, kernels, vb).expect("net");
+            let mut t = Trainer::new(small_cfg(), &vm).expect("trainer");
+            (0..12)
+                .map(|_| {
+                    t.train_step(&s.diffusion, &net, &s.data, &Device::Cpu).expect("step").loss
+                })
+                .collect()
+        };
+        let fused = run(ec_transformer::Kernels::Fused);
+        let reference = run(ec_transformer::Kernels::Reference);
+        for (step, (a, b)) in fused.iter().zip(&reference).enumerate() {
+            assert!((a - b).abs() <= 1e-4 * b.abs().max(1.0), "step {step}: {a} vs {b}");
+        }
+        assert_ne!(fused[0], fused[11], "the run trains");
+    }
+
+    #[test]
     fn a_resumed_run_continues_exactly() {
         let s = setup();
         let dev = Device::Cpu;
