@@ -21,14 +21,20 @@ const KC: usize = 128;
 /// Most rows per task (a multiple of MR).
 const MC: usize = 96;
 
-/// Rows per task for `m` rows: at most [`MC`], small enough that every thread gets about four
-/// blocks when `m` is small.
-fn block_rows(m: usize, parallel: bool) -> usize {
-    if !parallel {
-        return MC;
-    }
-    let per = m.div_ceil(4 * rayon::current_num_threads());
-    (per.div_ceil(MR) * MR).clamp(MR, MC)
+/// Blocks of 12-row panels for `m` rows: a multiple of the thread count (when `parallel`),
+/// each of at most [`MC`] rows. Block `i` of `n` covers panels `i·P/n .. (i+1)·P/n`, so block
+/// sizes differ by at most one panel: at 245 rows (sampling at batch 1) two threads get 10 and
+/// 11 panels, where fixed blocks of three panels gave them 12 and 9.
+fn blocks(m: usize, parallel: bool) -> usize {
+    let panels = m.div_ceil(MR);
+    let per = MC / MR;
+    let n = if parallel {
+        let t = rayon::current_num_threads().max(1);
+        t * panels.div_ceil(t * per)
+    } else {
+        panels.div_ceil(per)
+    };
+    n.clamp(1, panels.max(1))
 }
 
 /// Whether this CPU runs the AVX-512 kernel.
@@ -359,12 +365,12 @@ mod avx512 {
         let c = CPtr(c);
         let panels = n.div_ceil(NR);
         assert!(bp.len() >= k * panels * NR, "packed B too short");
-        let mcb = block_rows(m, parallel);
-        let blocks = m.div_ceil(mcb);
+        let panels_m = m.div_ceil(MR);
+        let blocks = blocks(m, parallel);
         // One task per block of rows, through every K block: one parallel region per product.
         let run = |blk: usize, apack: &mut Vec<f32>| {
-            let i0 = blk * mcb;
-            let mc = mcb.min(m - i0);
+            let i0 = blk * panels_m / blocks * MR;
+            let mc = ((blk + 1) * panels_m / blocks * MR).min(m) - i0;
             for k0 in (0..k).step_by(KC) {
                 let kc = KC.min(k - k0);
                 let acc = accumulate || k0 > 0;

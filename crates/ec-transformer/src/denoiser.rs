@@ -11,7 +11,7 @@ use candle_core::{DType, Result, Tensor, bail};
 use candle_nn::{Init, Linear, Module, VarBuilder};
 
 use crate::config::Config;
-use crate::layers::{Kernels, Mlp, linear_gelu, linear_torch_default};
+use crate::layers::{FrozenMlp, Kernels, Mlp, linear_gelu, linear_nd, linear_torch_default};
 use crate::transformer::ParticleTransformer;
 
 /// Scale of the learned action / view encodings, `0.02 · randn` in the original.
@@ -47,6 +47,7 @@ struct TimeMlp {
     fc2: Linear,
     width: usize,
     kernels: Kernels,
+    frozen: Option<FrozenMlp>,
 }
 
 impl TimeMlp {
@@ -56,13 +57,19 @@ impl TimeMlp {
             fc2: linear_torch_default(4 * width, width, true, vb.pp("3"))?,
             width,
             kernels,
+            frozen: None,
         })
     }
 
     /// `t: [B]` → `[B, D]` in `dtype`.
     fn forward(&self, t: &Tensor, dtype: DType) -> Result<Tensor> {
         let emb = sinusoidal_embedding(t, self.width)?.to_dtype(dtype)?; // [B, D]
-        self.fc2.forward(&linear_gelu(&self.fc1, &emb, self.kernels)?) // [B, D]
+        if let Some(f) = &self.frozen
+            && self.kernels.fused_for(&emb)
+        {
+            return f.forward(&emb);
+        }
+        linear_nd(&self.fc2, &linear_gelu(&self.fc1, &emb, self.kernels)?, self.kernels) // [B, D]
     }
 }
 
@@ -225,6 +232,15 @@ impl Denoiser {
     /// afterwards would leave those copies stale, so only call it on weights that no longer
     /// change.
     pub fn freeze_weights(&mut self) -> Result<()> {
+        self.time_mlp.frozen = Some(FrozenMlp::new(&self.time_mlp.fc1, &self.time_mlp.fc2)?);
+        for mlp in [
+            &mut self.action_projection,
+            &mut self.particle_projection,
+            &mut self.action_decoder,
+            &mut self.particle_decoder,
+        ] {
+            mlp.freeze()?;
+        }
         self.particle_transformer.freeze()
     }
 

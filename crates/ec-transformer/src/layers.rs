@@ -100,6 +100,33 @@ pub(crate) struct Mlp {
     fc1: Linear,
     fc2: Linear,
     kernels: Kernels,
+    frozen: Option<FrozenMlp>,
+}
+
+/// `Linear → GELU → Linear` with both weights packed once, for inference on fixed weights.
+#[derive(Debug, Clone)]
+pub(crate) struct FrozenMlp {
+    /// The first Linear without its bias (added in the fused GELU), its bias, the second.
+    fc1: ec_kernels::PackedLinear,
+    bias1: Tensor,
+    fc2: ec_kernels::PackedLinear,
+}
+
+impl FrozenMlp {
+    pub(crate) fn new(fc1: &Linear, fc2: &Linear) -> Result<Self> {
+        let bias1 = fc1.bias().cloned().ok_or_else(|| {
+            candle_core::Error::Msg("frozen MLP: the first Linear has no bias".into())
+        })?;
+        Ok(Self {
+            fc1: ec_kernels::PackedLinear::new(fc1.weight(), None)?,
+            bias1,
+            fc2: ec_kernels::PackedLinear::new(fc2.weight(), fc2.bias())?,
+        })
+    }
+
+    pub(crate) fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        self.fc2.forward(&ec_kernels::bias_gelu(&self.fc1.forward(x)?, &self.bias1)?)
+    }
 }
 
 impl Mlp {
@@ -114,13 +141,25 @@ impl Mlp {
             fc1: linear_torch_default(input, hidden, true, vb.pp("0"))?,
             fc2: linear_torch_default(hidden, output, true, vb.pp("2"))?,
             kernels,
+            frozen: None,
         })
+    }
+
+    /// Packs the weights once (see [`crate::Denoiser::freeze_weights`]).
+    pub(crate) fn freeze(&mut self) -> Result<()> {
+        self.frozen = Some(FrozenMlp::new(&self.fc1, &self.fc2)?);
+        Ok(())
     }
 }
 
 impl Module for Mlp {
     /// `[.., i] → [.., o]`.
     fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        if let Some(f) = &self.frozen
+            && self.kernels.fused_for(x)
+        {
+            return f.forward(x);
+        }
         linear_nd(&self.fc2, &linear_gelu(&self.fc1, x, self.kernels)?, self.kernels)
     }
 }
