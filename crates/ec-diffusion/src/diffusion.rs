@@ -187,36 +187,30 @@ impl Diffusion {
         goal: &Tensor,
         seed: u64,
     ) -> Result<Tensor> {
-        ec_kernels::on_pool(|| self.sample_ddpm_here(net, state, goal, seed))
-    }
-
-    fn sample_ddpm_here(
-        &self,
-        net: &dyn DenoiseNet,
-        state: &Tensor,
-        goal: &Tensor,
-        seed: u64,
-    ) -> Result<Tensor> {
-        let dev = state.device();
-        let b = state.dim(0)?;
-        let shape = (b, self.cfg.horizon, self.cfg.transition_dim());
-        let mut rng = ChaCha8Rng::seed_from_u64(seed);
-        let mut x = self.apply_conditioning(&Self::normal(shape, &mut rng, dev)?, state, goal)?;
-        let s = &self.schedule;
-        for i in (0..s.steps).rev() {
-            let x0_hat = net.forward(&x, &self.step_tensor(i, b, dev)?)?.detach();
-            let mean = ((x0_hat * s.posterior_mean_coef1[i])? + (&x * s.posterior_mean_coef2[i])?)?;
-            x = if i > 0 {
-                let sd = (0.5 * s.posterior_log_variance_clipped[i]).exp();
-                (mean + (Self::normal(shape, &mut rng, dev)? * sd)?)?
-            } else {
-                mean
-            };
-            // Sampling needs no gradient: detaching drops the op graph, which otherwise keeps
-            // every intermediate of every step alive (tens of GB at batch 96).
-            x = self.apply_conditioning(&x, state, goal)?.detach();
-        }
-        Ok(x)
+        ec_kernels::on_pool(|| {
+            let dev = state.device();
+            let b = state.dim(0)?;
+            let shape = (b, self.cfg.horizon, self.cfg.transition_dim());
+            let mut rng = ChaCha8Rng::seed_from_u64(seed);
+            let mut x =
+                self.apply_conditioning(&Self::normal(shape, &mut rng, dev)?, state, goal)?;
+            let s = &self.schedule;
+            for i in (0..s.steps).rev() {
+                let x0_hat = net.forward(&x, &self.step_tensor(i, b, dev)?)?.detach();
+                let mean =
+                    ((x0_hat * s.posterior_mean_coef1[i])? + (&x * s.posterior_mean_coef2[i])?)?;
+                x = if i > 0 {
+                    let sd = (0.5 * s.posterior_log_variance_clipped[i]).exp();
+                    (mean + (Self::normal(shape, &mut rng, dev)? * sd)?)?
+                } else {
+                    mean
+                };
+                // Sampling needs no gradient: detaching drops the op graph, which otherwise keeps
+                // every intermediate of every step alive (tens of GB at batch 96).
+                x = self.apply_conditioning(&x, state, goal)?.detach();
+            }
+            Ok(x)
+        })
     }
 
     /// Deterministic DDIM sampling (η = 0) over `steps` evenly spaced diffusion steps
@@ -229,48 +223,40 @@ impl Diffusion {
         steps: usize,
         seed: u64,
     ) -> Result<Tensor> {
-        ec_kernels::on_pool(|| self.sample_ddim_here(net, state, goal, steps, seed))
-    }
-
-    fn sample_ddim_here(
-        &self,
-        net: &dyn DenoiseNet,
-        state: &Tensor,
-        goal: &Tensor,
-        steps: usize,
-        seed: u64,
-    ) -> Result<Tensor> {
-        let s = &self.schedule;
-        if steps == 0 || steps > s.steps {
-            candle_core::bail!("DDIM needs 1..={} steps, got {steps}", s.steps);
-        }
-        let dev = state.device();
-        let b = state.dim(0)?;
-        let shape = (b, self.cfg.horizon, self.cfg.transition_dim());
-        let mut rng = ChaCha8Rng::seed_from_u64(seed);
-        let mut x = self.apply_conditioning(&Self::normal(shape, &mut rng, dev)?, state, goal)?;
-        // Visited steps, evenly spaced from T−1 down to 0 (rounded).
-        let last = s.steps - 1;
-        let ts: Vec<usize> = if steps == 1 {
-            vec![last]
-        } else {
-            let m = steps - 1;
-            (0..steps).map(|k| (last * (m - k) + m / 2) / m).collect()
-        };
-        for (k, &t) in ts.iter().enumerate() {
-            let x0_hat = net.forward(&x, &self.step_tensor(t, b, dev)?)?.detach();
-            let a_t = s.alphas_cumprod[t];
-            let eps = ((&x - (&x0_hat * a_t.sqrt())?)? / (1.0 - a_t).sqrt())?;
-            x = match ts.get(k + 1) {
-                Some(&next) => {
-                    let a_n = s.alphas_cumprod[next];
-                    ((x0_hat * a_n.sqrt())? + (eps * (1.0 - a_n).sqrt())?)?
-                }
-                None => x0_hat,
+        ec_kernels::on_pool(|| {
+            let s = &self.schedule;
+            if steps == 0 || steps > s.steps {
+                candle_core::bail!("DDIM needs 1..={} steps, got {steps}", s.steps);
+            }
+            let dev = state.device();
+            let b = state.dim(0)?;
+            let shape = (b, self.cfg.horizon, self.cfg.transition_dim());
+            let mut rng = ChaCha8Rng::seed_from_u64(seed);
+            let mut x =
+                self.apply_conditioning(&Self::normal(shape, &mut rng, dev)?, state, goal)?;
+            // Visited steps, evenly spaced from T−1 down to 0 (rounded).
+            let last = s.steps - 1;
+            let ts: Vec<usize> = if steps == 1 {
+                vec![last]
+            } else {
+                let m = steps - 1;
+                (0..steps).map(|k| (last * (m - k) + m / 2) / m).collect()
             };
-            x = self.apply_conditioning(&x, state, goal)?.detach();
-        }
-        Ok(x)
+            for (k, &t) in ts.iter().enumerate() {
+                let x0_hat = net.forward(&x, &self.step_tensor(t, b, dev)?)?.detach();
+                let a_t = s.alphas_cumprod[t];
+                let eps = ((&x - (&x0_hat * a_t.sqrt())?)? / (1.0 - a_t).sqrt())?;
+                x = match ts.get(k + 1) {
+                    Some(&next) => {
+                        let a_n = s.alphas_cumprod[next];
+                        ((x0_hat * a_n.sqrt())? + (eps * (1.0 - a_n).sqrt())?)?
+                    }
+                    None => x0_hat,
+                };
+                x = self.apply_conditioning(&x, state, goal)?.detach();
+            }
+            Ok(x)
+        })
     }
 
     /// The first action of every sampled plan, `[B, A]` (what the MPC policy executes).
