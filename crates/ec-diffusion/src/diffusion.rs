@@ -188,9 +188,7 @@ impl Diffusion {
         seed: u64,
     ) -> Result<Tensor> {
         ec_kernels::on_pool(|| {
-            let dev = state.device();
-            let b = state.dim(0)?;
-            let shape = (b, self.cfg.horizon, self.cfg.transition_dim());
+            let (dev, b, shape) = (state.device(), state.dim(0)?, self.plan_shape(state)?);
             let mut rng = ChaCha8Rng::seed_from_u64(seed);
             let mut x =
                 self.apply_conditioning(&Self::normal(shape, &mut rng, dev)?, state, goal)?;
@@ -228,9 +226,7 @@ impl Diffusion {
             if steps == 0 || steps > s.steps {
                 candle_core::bail!("DDIM needs 1..={} steps, got {steps}", s.steps);
             }
-            let dev = state.device();
-            let b = state.dim(0)?;
-            let shape = (b, self.cfg.horizon, self.cfg.transition_dim());
+            let (dev, b, shape) = (state.device(), state.dim(0)?, self.plan_shape(state)?);
             let mut rng = ChaCha8Rng::seed_from_u64(seed);
             let mut x =
                 self.apply_conditioning(&Self::normal(shape, &mut rng, dev)?, state, goal)?;
@@ -257,6 +253,11 @@ impl Diffusion {
             }
             Ok(x)
         })
+    }
+
+    /// `[B, H, A + P·F]` for a batch of conditions `state [B, P·F]`.
+    fn plan_shape(&self, state: &Tensor) -> Result<(usize, usize, usize)> {
+        Ok((state.dim(0)?, self.cfg.horizon, self.cfg.transition_dim()))
     }
 
     /// The first action of every sampled plan, `[B, A]` (what the MPC policy executes).
