@@ -172,12 +172,12 @@ fn bench_dlp(a: &BenchArgs) -> Result<()> {
             Ok(())
         })?;
         let enc_s = median_seconds(iters, || {
-            std::hint::black_box(ec_kernels::on_pool(|| model.encode(&x))?);
+            std::hint::black_box(model.encode(&x)?);
             Ok(())
         })?;
         rows.push(serde_json::json!({
             "preset": preset, "image_size": r, "batch": cfg.batch,
-            "params": vm.all_vars().iter().map(|v| v.elem_count()).sum::<usize>(),
+            "params": ec_transformer::num_parameters(&vm),
             "train_step_s": train_s, "encode_images_per_s": cfg.batch as f64 / enc_s,
             "threads": rayon::current_num_threads(),
         }));

@@ -451,12 +451,15 @@ impl Dlp {
     /// # Shapes
     /// `[B, 3, H, W]` in [0, 1] → `[B, M, 6 + n]`
     pub fn encode(&self, x: &Tensor) -> Result<Tensor> {
-        let (_, _, z_base, p) = self.encode_attrs(x)?;
-        let z = (&z_base + &p.mu_off)?;
-        let (a, b) = beta_params(&p.log_a, &p.log_b)?;
-        let obj_on = (&a / (&a + &b)?)?;
-        let (mu_f, _) = self.features(x, &z, &p.mu_s)?;
-        Tensor::cat(&[z, p.mu_s, p.mu_d, mu_f, obj_on], 2)
+        // On rayon's pool, as the training step: the kernels' short regions cost no wake-ups.
+        ec_kernels::on_pool(|| {
+            let (_, _, z_base, p) = self.encode_attrs(x)?;
+            let z = (&z_base + &p.mu_off)?;
+            let (a, b) = beta_params(&p.log_a, &p.log_b)?;
+            let obj_on = (&a / (&a + &b)?)?;
+            let (mu_f, _) = self.features(x, &z, &p.mu_s)?;
+            Tensor::cat(&[z, p.mu_s, p.mu_d, mu_f, obj_on], 2)
+        })
     }
 
     /// Features encoder (§5.4) at `z` with window `sigmoid(z_scale)`: `(mu_f, lv_f)` and the

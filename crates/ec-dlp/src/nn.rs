@@ -13,24 +13,7 @@ use candle_core::{CpuStorage, CustomOp2, DType, Layout, Module, Result, Shape, T
 use candle_nn::{GroupNorm, Init, Linear, VarBuilder};
 use rand::Rng;
 
-/// Which implementation of the convolutions, normalisations and linear layers runs.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
-pub enum Kernels {
-    /// The fused kernels of `ec-kernels` where they apply (f32 on the CPU), the composed ops
-    /// elsewhere.
-    #[default]
-    Fused,
-    /// Only ops composed from candle primitives: the reference the fused path is checked
-    /// against.
-    Reference,
-}
-
-impl Kernels {
-    /// Whether the fused kernels run on `x`.
-    pub fn fused_for(self, x: &Tensor) -> bool {
-        self == Kernels::Fused && ec_kernels::supported(x)
-    }
-}
+pub use ec_kernels::Kernels;
 
 /// A 2-D convolution with replicate padding done outside the conv.
 pub struct Conv {

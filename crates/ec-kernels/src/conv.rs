@@ -210,6 +210,20 @@ impl Geom {
     fn group(&self) -> usize {
         256usize.div_ceil(self.hw_out().max(1)).clamp(1, self.b.max(1))
     }
+
+    /// Samples `b0..b1` of group `gi` (groups of [`Self::group`] samples).
+    fn group_samples(&self, gi: usize) -> (usize, usize) {
+        let gs = self.group();
+        (gi * gs, self.b.min((gi + 1) * gs))
+    }
+
+    /// Unfolds samples `b0..b1` of the batch `x` side by side into `cols [C·k·k, (b1 − b0)·Ho·Wo]`.
+    fn im2col_group(&self, x: &[f32], (b0, b1): (usize, usize), cols: &mut [f32]) {
+        let (hw, ld) = (self.hw_out(), (b1 - b0) * self.hw_out());
+        for bi in b0..b1 {
+            self.im2col(&x[bi * self.x_len()..(bi + 1) * self.x_len()], cols, ld, (bi - b0) * hw);
+        }
+    }
 }
 
 /// Largest unfolded input (values) a convolution keeps for its backward pass: 64 MB. Above it
@@ -245,7 +259,7 @@ fn forward(
                yp: SendPtr,
                own: &mut Vec<f32>,
                yg: &mut Vec<f32>| unsafe {
-        let (b0, b1) = (gi * gs, g.b.min((gi + 1) * gs));
+        let (b0, b1) = g.group_samples(gi);
         let ld = (b1 - b0) * hw;
         let cols = match cp {
             Some(cp) => std::slice::from_raw_parts_mut(cp.at(ckk * b0 * hw), ckk * ld),
@@ -254,9 +268,7 @@ fn forward(
                 &mut own[..ckk * ld]
             }
         };
-        for bi in b0..b1 {
-            g.im2col(&x[bi * g.x_len()..(bi + 1) * g.x_len()], cols, ld, (bi - b0) * hw);
-        }
+        g.im2col_group(x, (b0, b1), cols);
         // One sample: straight into y; a group: through `yg [O, ld]`.
         let direct = b1 - b0 == 1;
         let dst = if direct {
@@ -354,7 +366,7 @@ fn backward(
                     let mut pt = Partial { dw: vec![0f32; g.o * ckk], db: vec![0f32; g.o] };
                     let (mut own, mut dyg) = (Vec::new(), Vec::new());
                     for gi in ti * per..groups.min((ti + 1) * per) {
-                        let (b0, b1) = (gi * gs, g.b.min((gi + 1) * gs));
+                        let (b0, b1) = g.group_samples(gi);
                         let ld = (b1 - b0) * hw;
                         // The group's columns from the forward pass (this task's part of the
                         // cache only), or unfolded again.
@@ -362,15 +374,8 @@ fn backward(
                             std::slice::from_raw_parts_mut(cp.at(ckk * b0 * hw), ckk * ld)
                         } else {
                             own.resize(ckk * ld, 0.0);
-                            for bi in b0..b1 {
-                                g.im2col(
-                                    &x[bi * g.x_len()..(bi + 1) * g.x_len()],
-                                    &mut own,
-                                    ld,
-                                    (bi - b0) * hw,
-                                );
-                            }
-                            &mut own
+                            g.im2col_group(x, (b0, b1), &mut own[..ckk * ld]);
+                            &mut own[..ckk * ld]
                         };
                         // dy of the group as [O, ld] (one sample: in place).
                         let dyp = if b1 - b0 == 1 {

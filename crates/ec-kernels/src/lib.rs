@@ -45,6 +45,25 @@ pub fn supported(t: &candle_core::Tensor) -> bool {
     t.device().is_cpu() && t.dtype() == candle_core::DType::F32
 }
 
+/// Which implementation of the hot ops a model (the denoiser, DLP) runs.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum Kernels {
+    /// The fused kernels of this crate where they apply (f32 on the CPU), the composed ops
+    /// elsewhere.
+    #[default]
+    Fused,
+    /// Only ops composed from candle primitives: the reference the fused kernels are checked
+    /// against, and what runs on other devices and dtypes.
+    Reference,
+}
+
+impl Kernels {
+    /// Whether the fused kernels run on `x`.
+    pub fn fused_for(self, x: &candle_core::Tensor) -> bool {
+        self == Kernels::Fused && supported(x)
+    }
+}
+
 /// Runs `f` on a thread of rayon's pool (directly if already on one).
 ///
 /// The kernels' parallel regions are short (tens of microseconds at batch 1): called from a

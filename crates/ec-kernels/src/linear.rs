@@ -35,7 +35,15 @@ pub fn linear(x: &Tensor, w: &Tensor, b: Option<&Tensor>) -> Result<Tensor> {
 pub struct PackedLinear {
     w: Tensor,
     b: Option<Tensor>,
-    packed: Option<Arc<Vec<f32>>>,
+    /// `None` without the AVX-512 kernel (`linear` then).
+    packed: Option<Arc<Packed>>,
+}
+
+/// `Wᵀ` packed for the kernel and the bias values.
+#[derive(Debug)]
+struct Packed {
+    wt: Vec<f32>,
+    bias: Option<Vec<f32>>,
 }
 
 impl PackedLinear {
@@ -46,11 +54,13 @@ impl PackedLinear {
             sizes(&Shape::from((1, i)), w.shape(), Some(b.shape()))?;
         }
         let wv = w.flatten_all()?.to_vec1::<f32>()?;
-        Ok(Self {
-            w: w.clone(),
-            b: b.cloned(),
-            packed: prepack_transposed(&wv, o, i).map(Arc::new),
-        })
+        let packed = match prepack_transposed(&wv, o, i) {
+            Some(wt) => {
+                Some(Arc::new(Packed { wt, bias: b.map(|b| b.to_vec1::<f32>()).transpose()? }))
+            }
+            None => None,
+        };
+        Ok(Self { w: w.clone(), b: b.cloned(), packed })
     }
 
     /// `x·Wᵀ (+ b)` over the last axis, as [`linear`].
@@ -58,23 +68,19 @@ impl PackedLinear {
         let Some(packed) = &self.packed else {
             return linear(x, &self.w, self.b.as_ref());
         };
+        let Packed { wt, bias } = &**packed;
         let (r, i, o) = sizes(x.shape(), self.w.shape(), self.b.as_ref().map(|b| b.shape()))?;
         let x = x.contiguous()?;
         let mut y = with_f32(&x, "packed linear input", |xs| {
             // SAFETY: x is r × i; the packed Wᵀ is i × o; y is r × o, written whole.
             Ok(unsafe {
                 written_by(r * o, |y| {
-                    sgemm_prepacked(r, o, i, View::rows(xs.as_ptr(), i), packed, y, o)
+                    sgemm_prepacked(r, o, i, View::rows(xs.as_ptr(), i), wt, y, o)
                 })
             })
         })?;
-        if let Some(b) = &self.b {
-            let b = b.to_vec1::<f32>()?;
-            y.par_chunks_mut(o * 64).for_each(|rows| {
-                for row in rows.chunks_exact_mut(o) {
-                    row.iter_mut().zip(&b).for_each(|(v, b)| *v += b);
-                }
-            });
+        if let Some(b) = bias {
+            add_bias(&mut y, b);
         }
         Tensor::from_vec(y, out_shape(x.shape(), o), x.device())
     }
@@ -140,13 +146,19 @@ fn forward(x: &[f32], w: &[f32], b: Option<&[f32]>, (r, i, o): (usize, usize, us
         })
     };
     if let Some(b) = b {
-        y.par_chunks_mut(o * 64).for_each(|rows| {
-            for row in rows.chunks_exact_mut(o) {
-                row.iter_mut().zip(b).for_each(|(v, b)| *v += b);
-            }
-        });
+        add_bias(&mut y, b);
     }
     y
+}
+
+/// `y[r, :] += b` for every row of `y` (rows of `b.len()` values), in parallel.
+fn add_bias(y: &mut [f32], b: &[f32]) {
+    let o = b.len();
+    y.par_chunks_mut(o * 64).for_each(|rows| {
+        for row in rows.chunks_exact_mut(o) {
+            row.iter_mut().zip(b).for_each(|(v, b)| *v += b);
+        }
+    });
 }
 
 /// `(dx, dW, db)` for `dy`.

@@ -242,17 +242,13 @@ fn pack_a(a: View, i0: usize, mc: usize, k0: usize, kc: usize, out: &mut Vec<f32
 /// `B = Wᵀ` of a weight `W [n, k]` (row-major), packed once for [`sgemm_prepacked`]; `None`
 /// without AVX-512 (the fallback multiplies W directly).
 pub(crate) fn prepack_transposed(w: &[f32], n: usize, k: usize) -> Option<Vec<f32>> {
-    if m_kernel_available() && n > 0 && k > 0 {
+    if has_avx512() && n > 0 && k > 0 {
         let mut out = Vec::new();
         pack_b(View::transposed(w.as_ptr(), k), k, n, &mut out, true);
         Some(out)
     } else {
         None
     }
-}
-
-fn m_kernel_available() -> bool {
-    cfg!(target_arch = "x86_64") && has_avx512()
 }
 
 /// `C[m × n] = A[m × k] · B` with B from [`prepack_transposed`].
@@ -284,12 +280,8 @@ thread_local! {
     static A_PACK: std::cell::Cell<Vec<f32>> = const { std::cell::Cell::new(Vec::new()) };
 }
 
-/// The thread's buffer (empty if a nested call on this thread holds it).
-fn take_buffer(key: &'static std::thread::LocalKey<std::cell::Cell<Vec<f32>>>) -> Vec<f32> {
-    key.with(|cell| cell.take())
-}
-
-/// A thread's A-packing buffer, given back when the task ends.
+/// A thread's packing buffer (empty if a nested call on this thread holds it), given back
+/// when dropped.
 struct Reuse {
     buf: Vec<f32>,
     key: &'static std::thread::LocalKey<std::cell::Cell<Vec<f32>>>,
@@ -297,7 +289,7 @@ struct Reuse {
 
 impl Reuse {
     fn new(key: &'static std::thread::LocalKey<std::cell::Cell<Vec<f32>>>) -> Self {
-        Self { buf: take_buffer(key), key }
+        Self { buf: key.with(|cell| cell.take()), key }
     }
 }
 
@@ -339,11 +331,10 @@ mod avx512 {
         accumulate: bool,
         parallel: bool,
     ) {
-        let mut bpack = take_buffer(&B_PACK);
-        pack_b(b, k, n, &mut bpack, parallel);
+        let mut bpack = Reuse::new(&B_PACK);
+        pack_b(b, k, n, &mut bpack.buf, parallel);
         // SAFETY: forwarded contract; bpack holds B packed for (k, n).
-        unsafe { sgemm_packed(m, n, k, a, &bpack, c, ldc, accumulate, parallel) };
-        B_PACK.with(|cell| cell.replace(bpack));
+        unsafe { sgemm_packed(m, n, k, a, &bpack.buf, c, ldc, accumulate, parallel) };
     }
 
     /// [`sgemm`] with B already packed by [`super::pack_b`] for these `k` and `n`.

@@ -227,10 +227,10 @@ impl Denoiser {
         Tensor::cat(&[action_out, entity_out], 2) // [B, H, A + P·F]
     }
 
-    /// For inference on fixed weights (a loaded policy): the fused path's concatenated
-    /// weights are built once here rather than at every forward. Training this network
-    /// afterwards would leave those copies stale, so only call it on weights that no longer
-    /// change.
+    /// For inference on fixed weights (a loaded policy): every Linear of the fused path is
+    /// packed once here ([`ec_kernels::PackedLinear`]) rather than at every forward. Training
+    /// this network afterwards would leave those copies stale, so only call it on weights that
+    /// no longer change.
     pub fn freeze_weights(&mut self) -> Result<()> {
         self.time_mlp.frozen = Some(FrozenMlp::new(&self.time_mlp.fc1, &self.time_mlp.fc2)?);
         for mlp in [

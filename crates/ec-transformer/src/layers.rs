@@ -47,24 +47,7 @@ pub(crate) fn linear_transformer(
     Ok(Linear::new(weight, bias))
 }
 
-/// Which implementation of the hot ops a network uses.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
-pub enum Kernels {
-    /// The fused CPU kernels of `ec-kernels` where they apply (f32 on the CPU), the composed
-    /// ops elsewhere.
-    #[default]
-    Fused,
-    /// Only ops composed from candle primitives: the reference the fused kernels are checked
-    /// against, and what runs on other devices and dtypes.
-    Reference,
-}
-
-impl Kernels {
-    /// Whether the fused kernels run on `x`.
-    pub(crate) fn fused_for(self, x: &Tensor) -> bool {
-        self == Kernels::Fused && ec_kernels::supported(x)
-    }
-}
+pub use ec_kernels::Kernels;
 
 /// `x·Wᵀ + b` over the last axis as one 2-D matmul whatever the rank of `x` (candle's `Linear`
 /// broadcasts the weight over the leading axes and runs a slow batched matmul instead); the

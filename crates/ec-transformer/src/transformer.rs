@@ -14,7 +14,8 @@ use candle_nn::{Init, Linear, Module, VarBuilder};
 
 use crate::config::Config;
 use crate::layers::{
-    INIT_STD, Kernels, LN_EPS, layer_norm, linear_gelu, linear_nd, linear_transformer, modulate,
+    FrozenMlp, INIT_STD, Kernels, LN_EPS, layer_norm, linear_gelu, linear_nd, linear_transformer,
+    modulate,
 };
 use ec_kernels::PackedLinear;
 
@@ -101,8 +102,8 @@ impl SelfAttention {
 struct FeedForward {
     fc_1: Linear,
     proj: Linear,
-    /// `fc_1` without its bias (fused into the GELU), its bias, and `proj`, packed once.
-    frozen: Option<(PackedLinear, Tensor, PackedLinear)>,
+    /// `fc_1` and `proj` packed once for inference.
+    frozen: Option<FrozenMlp>,
 }
 
 impl FeedForward {
@@ -116,22 +117,16 @@ impl FeedForward {
     }
 
     fn freeze(&mut self) -> Result<()> {
-        let bias =
-            self.fc_1.bias().cloned().ok_or_else(|| candle_core::Error::Msg("fc_1 bias".into()))?;
-        self.frozen = Some((
-            PackedLinear::new(self.fc_1.weight(), None)?,
-            bias,
-            PackedLinear::new(self.proj.weight(), self.proj.bias())?,
-        ));
+        self.frozen = Some(FrozenMlp::new(&self.fc_1, &self.proj)?);
         Ok(())
     }
 
     /// `[B, N, H, D] → [B, N, H, D]`.
     fn forward(&self, x: &Tensor, kernels: Kernels) -> Result<Tensor> {
-        if let Some((fc_1, bias, proj)) = &self.frozen
+        if let Some(f) = &self.frozen
             && kernels.fused_for(x)
         {
-            return proj.forward(&ec_kernels::bias_gelu(&fc_1.forward(x)?, bias)?);
+            return f.forward(x);
         }
         linear_nd(&self.proj, &linear_gelu(&self.fc_1, x, kernels)?, kernels)
     }
@@ -332,9 +327,9 @@ impl ParticleTransformer {
         })
     }
 
-    /// Concatenates the fused kernels' packed weights once instead of at every forward. The
-    /// weights must not change afterwards (training would leave the copies stale): for loaded
-    /// policies only.
+    /// Packs every Linear's weight once (q/k/v and the six modulations concatenated) instead
+    /// of at every forward. The weights must not change afterwards (training would leave the
+    /// packed copies stale): for loaded policies only.
     pub(crate) fn freeze(&mut self) -> Result<()> {
         self.blocks.iter_mut().try_for_each(AdaLnBlock::freeze)?;
         self.ln_f.freeze()?;
