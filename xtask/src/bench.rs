@@ -345,24 +345,24 @@ fn bench_denoiser(a: &BenchArgs) -> Result<()> {
         let tcfg = TrainConfig { accumulate: 1, ..TrainConfig::paper() };
         let mut trainer = Trainer::new(tcfg, &varmap)?;
         let data = synthetic_windows(cfg.horizon)?;
-        trainer.train_step(&diffusion, &net, &data, &dev)?; // warm-up
-        let t0 = Instant::now();
-        for _ in 0..iters {
+        // The same statistic and counts as `torch_ecdiffuser_ref.py`: the median of `iters`
+        // training steps, of 4 × `iters` batch-1 samples and of `iters` batch-96 samples,
+        // each after one warm-up call.
+        let train_s = median_seconds(iters, || {
             trainer.train_step(&diffusion, &net, &data, &dev)?;
-        }
-        let train_s = t0.elapsed().as_secs_f64() / iters as f64;
+            Ok(())
+        })?;
         // Sampling runs as a loaded policy does, on frozen weights.
         net.freeze_weights()?;
         let mut sample = Vec::new();
-        for b in [1usize, 96] {
+        for (b, n) in [(1usize, 4 * iters), (96, iters)] {
             let state = Tensor::zeros((b, 480), DType::F32, &dev)?;
-            diffusion.sample_ddpm(&net, &state, &state, 0)?; // warm-up
-            let n = if b == 1 { iters } else { iters.min(2) };
-            let t0 = Instant::now();
-            for k in 0..n {
-                std::hint::black_box(diffusion.sample_ddpm(&net, &state, &state, k as u64)?);
-            }
-            sample.push(t0.elapsed().as_secs_f64() / n as f64);
+            let mut seed = 0u64;
+            sample.push(median_seconds(n, || {
+                seed += 1;
+                std::hint::black_box(diffusion.sample_ddpm(&net, &state, &state, seed)?);
+                Ok(())
+            })?);
         }
         rows.push(serde_json::json!({
             "config": name, "params": ec_transformer::num_parameters(&varmap),

@@ -13,7 +13,7 @@ use rayon::prelude::*;
 
 use crate::cpu::{SendPtr, View, f32_slice, with_f32, written_by};
 use crate::math;
-use crate::sgemm::sgemm;
+use crate::sgemm::{prepack, sgemm, sgemm_prepacked};
 
 /// `softmax(q·kᵀ/√hd)·v` for every head.
 ///
@@ -21,12 +21,20 @@ use crate::sgemm::sgemm;
 /// - `qkv`: `[B, T, 3·D]`, the query, key and value projections side by side (`[q | k | v]`),
 ///   each `D = heads · hd` wide with head `h` in columns `h·hd .. (h+1)·hd`; f32 on the CPU
 /// - returns `[B, T, D]` with the heads side by side in the same order
+///
+/// When `qkv` is not tracked for gradients (sampling), no probabilities are kept: each head
+/// runs in blocks of [`ROW_BLOCK`] query rows whose scores stay in L1.
 pub fn attention(qkv: &Tensor, heads: usize) -> Result<Tensor> {
-    qkv.apply_op1(Attention { heads, probs: Mutex::new(None) })
+    qkv.apply_op1(Attention { heads, keep_probs: qkv.track_op(), probs: Mutex::new(None) })
 }
+
+/// Query rows per block of the inference path: 24 rows of a few hundred scores fit in L1.
+const ROW_BLOCK: usize = 24;
 
 struct Attention {
     heads: usize,
+    /// Keep the probabilities for a backward pass (the input is tracked).
+    keep_probs: bool,
     /// `[B, heads, T, T]` softmax probabilities of the forward pass.
     probs: Mutex<Option<Vec<f32>>>,
 }
@@ -96,16 +104,17 @@ unsafe fn mm(
     }
 }
 
-/// In-place softmax of each `t`-long row.
-fn softmax_rows(p: &mut [f32], t: usize) {
+/// In-place `softmax(scale · row)` of each `t`-long row (`scale > 0`; folding the scale in here
+/// saves a pass over the scores).
+fn softmax_rows(p: &mut [f32], t: usize, scale: f32) {
     #[cfg(target_arch = "x86_64")]
     if crate::sgemm::has_avx512() {
         // SAFETY: AVX-512 detected.
-        return unsafe { softmax_rows_x16(p, t) };
+        return unsafe { softmax_rows_x16(p, t, scale) };
     }
     for row in p.chunks_exact_mut(t) {
         let max = row.iter().copied().fold(f32::NEG_INFINITY, f32::max);
-        row.iter_mut().for_each(|v| *v = math::exp(*v - max));
+        row.iter_mut().for_each(|v| *v = math::exp((*v - max) * scale));
         let inv = 1.0 / row.iter().sum::<f32>();
         row.iter_mut().for_each(|v| *v *= inv);
     }
@@ -113,7 +122,7 @@ fn softmax_rows(p: &mut [f32], t: usize) {
 
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx512f")]
-fn softmax_rows_x16(p: &mut [f32], t: usize) {
+fn softmax_rows_x16(p: &mut [f32], t: usize, scale: f32) {
     use std::arch::x86_64::*;
     let mask = |j: usize| math::x16::lanes(t, j);
     for row in p.chunks_exact_mut(t) {
@@ -127,10 +136,12 @@ fn softmax_rows_x16(p: &mut [f32], t: usize) {
                 mx = _mm512_max_ps(mx, v);
             }
             let mx = _mm512_set1_ps(_mm512_reduce_max_ps(mx));
+            let sc = _mm512_set1_ps(scale);
             let mut sum = _mm512_setzero_ps();
             for j in (0..t).step_by(16) {
                 let m = mask(j);
-                let e = math::x16::exp(_mm512_sub_ps(_mm512_maskz_loadu_ps(m, ptr.add(j)), mx));
+                let x = _mm512_mul_ps(_mm512_sub_ps(_mm512_maskz_loadu_ps(m, ptr.add(j)), mx), sc);
+                let e = math::x16::exp(x);
                 let e = _mm512_maskz_mov_ps(m, e);
                 sum = _mm512_add_ps(sum, e);
                 _mm512_mask_storeu_ps(ptr.add(j), m, e);
@@ -148,6 +159,53 @@ fn softmax_rows_x16(p: &mut [f32], t: usize) {
     }
 }
 
+/// The forward pass without the probabilities (nothing to differentiate): per head, Kᵀ and V
+/// are packed once, then each block of [`ROW_BLOCK`] query rows gets its scores, softmax and
+/// output while the scores are in L1. `None` without AVX-512 (the caller's path runs instead).
+fn forward_blocked(x: &[f32], dm: Dims) -> Option<Vec<f32>> {
+    if !crate::sgemm::has_avx512() {
+        return None;
+    }
+    let Dims { b, t, d, heads, hd } = dm;
+    let task = |bufs: &mut [Vec<f32>; 3], u: usize, out: SendPtr| {
+        let [kt, vp, scores] = bufs;
+        let (bi, h) = (u / heads, u % heads);
+        let [q, k, v] = dm.qkv_offsets(bi, h);
+        let o = dm.out_offset(bi, h);
+        // SAFETY (all views): head h of sample bi inside `x`, `t` rows of `3·d`.
+        let kt_view = View::transposed(unsafe { x.as_ptr().add(k) }, 3 * d);
+        let v_view = View::rows(unsafe { x.as_ptr().add(v) }, 3 * d);
+        // AVX-512 was checked above, so both pack.
+        let packed = prepack(kt_view, hd, t, kt, false) && prepack(v_view, t, hd, vp, false);
+        debug_assert!(packed);
+        scores.resize(ROW_BLOCK * t, 0.0);
+        for r0 in (0..t).step_by(ROW_BLOCK) {
+            let rows = ROW_BLOCK.min(t - r0);
+            let blk = &mut scores[..rows * t];
+            // SAFETY: rows r0.. of head h's queries; the scores buffer holds rows × t; this
+            // task alone writes head h's hd columns of sample bi's output rows (stride d).
+            unsafe {
+                let qv = View::rows(x.as_ptr().add(q + r0 * 3 * d), 3 * d);
+                sgemm_prepacked(rows, t, hd, qv, kt, blk.as_mut_ptr(), t, false);
+                softmax_rows(blk, t, dm.scale());
+                let pv = View::rows(blk.as_ptr(), t);
+                sgemm_prepacked(rows, hd, t, pv, vp, out.at(o + r0 * d), d, false);
+            }
+        }
+    };
+    // SAFETY: every (sample, head) task writes its head's columns of every output row.
+    let out = unsafe {
+        written_by(b * t * d, |op| {
+            let op = SendPtr::from_raw(op);
+            (0..b * heads).into_par_iter().for_each_init(
+                || [Vec::new(), Vec::new(), Vec::new()],
+                |bufs, u| task(bufs, u, op),
+            );
+        })
+    };
+    Some(out)
+}
+
 impl CustomOp1 for Attention {
     fn name(&self) -> &'static str {
         "ec-attention"
@@ -156,6 +214,11 @@ impl CustomOp1 for Attention {
     fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> Result<(CpuStorage, Shape)> {
         let dm = Dims::of(l.shape(), self.heads)?;
         let x = f32_slice(s, l, "attention qkv")?;
+        if !self.keep_probs
+            && let Some(out) = forward_blocked(x, dm)
+        {
+            return Ok((CpuStorage::F32(out), Shape::from((dm.b, dm.t, dm.d))));
+        }
         let Dims { b, t, d, heads, hd } = dm;
         // Neither buffer is zeroed: every head of every sample writes its t × t scores and its
         // hd columns of every output row (accumulate = false) before anything reads them.
@@ -175,10 +238,10 @@ impl CustomOp1 for Attention {
                     false,
                     View::rows(x.as_ptr().add(q), 3 * d),
                     View::transposed(x.as_ptr().add(k), 3 * d),
-                    dm.scale(),
+                    1.0,
                 );
                 // The block is initialised now.
-                softmax_rows(std::slice::from_raw_parts_mut(p, t * t), t);
+                softmax_rows(std::slice::from_raw_parts_mut(p, t * t), t, dm.scale());
                 mm(
                     t,
                     hd,
@@ -325,6 +388,18 @@ mod tests {
             let (y_ref, g_ref) = grads_of(&qkv, |x| attention_reference(x, heads), &w)?;
             assert_close(&y, &y_ref, 1e-6, "attention values")?;
             assert_close(&g, &g_ref, 1e-5, "attention qkv gradient")?;
+        }
+        Ok(())
+    }
+
+    #[test]
+    fn the_untracked_blocked_path_matches_the_reference() -> Result<()> {
+        // Row counts below, at and across ROW_BLOCK, head widths below and above one panel.
+        for (b, t, heads, hd) in [(1, 5, 2, 4), (2, 24, 4, 8), (1, 61, 8, 32), (2, 49, 1, 40)] {
+            let qkv = (uniform(&[b, t, 3 * heads * hd], 3)? * 3.0)?;
+            assert!(!qkv.track_op());
+            let y = attention(&qkv, heads)?;
+            assert_close(&y, &attention_reference(&qkv, heads)?, 1e-5, "blocked attention")?;
         }
         Ok(())
     }

@@ -14,6 +14,7 @@
 //! callers fall back to the reference ops otherwise, e.g. for f64 checks or a GPU device).
 
 mod adam;
+mod alloc;
 mod attention;
 mod conv;
 mod cpu;
@@ -29,6 +30,7 @@ mod sgemm;
 mod test_util;
 
 pub use adam::{AdamStep, adam_step, adam_step_reference};
+pub use alloc::retain_freed_memory;
 pub use attention::{attention, attention_reference};
 pub use conv::{conv2d, conv2d_reference};
 pub use group_norm::{group_norm, group_norm_reference};
@@ -64,13 +66,48 @@ impl Kernels {
     }
 }
 
-/// Runs `f` on a thread of rayon's pool (directly if already on one).
+/// Runs `f` on a thread of rayon's pool (directly if already on one), with the pool's other
+/// threads kept awake until `f` returns.
 ///
-/// The kernels' parallel regions are short (tens of microseconds at batch 1): called from a
-/// thread outside the pool, each one hands its work over and puts the caller to sleep until
-/// it is done, and the futex round trips were a tenth of sampling. From a pool thread the
-/// caller works on its own region and no one sleeps. Wrap whole steps (a training step, a
-/// sampling loop) in it.
+/// The kernels' parallel regions are short (tens of microseconds at batch 1) and the serial
+/// stretches between them longer than rayon's idle threads spin before sleeping (33 yields):
+/// they slept and were woken some 18 times per transformer layer, and the futex round trips
+/// were a tenth of sampling. Here the calling thread works on pool thread `W` while every
+/// other pool thread runs a spinner that steals and runs work the moment it appears (as an
+/// OpenMP runtime's threads spin between regions). Wrap whole steps (a training step, a
+/// sampling loop) in it. The first call also tunes malloc ([`retain_freed_memory`]).
 pub fn on_pool<R: Send>(f: impl FnOnce() -> R + Send) -> R {
-    if rayon::current_thread_index().is_some() { f() } else { rayon::scope(|_| f()) }
+    use std::sync::atomic::{AtomicBool, Ordering};
+    retain_freed_memory();
+    if rayon::current_thread_index().is_some() {
+        return f();
+    }
+    /// Ends the spinners when `f` returns or unwinds.
+    struct Done<'a>(&'a AtomicBool);
+    impl Drop for Done<'_> {
+        fn drop(&mut self) {
+            self.0.store(true, Ordering::Release);
+        }
+    }
+    let done = AtomicBool::new(false);
+    rayon::scope(|s| {
+        let owner = rayon::current_thread_index();
+        for _ in 1..rayon::current_num_threads() {
+            let done = &done;
+            s.spawn(move |_| {
+                // A spinner popped by the thread running `f` (while it waits inside a join)
+                // must return at once: spinning there would wait for `f`, below it on the stack.
+                if rayon::current_thread_index() == owner {
+                    return;
+                }
+                while !done.load(Ordering::Acquire) {
+                    if !matches!(rayon::yield_now(), Some(rayon::Yield::Executed)) {
+                        std::hint::spin_loop();
+                    }
+                }
+            });
+        }
+        let _done = Done(&done);
+        f()
+    })
 }

@@ -75,7 +75,7 @@ impl PackedLinear {
             // SAFETY: x is r × i; the packed Wᵀ is i × o; y is r × o, written whole.
             Ok(unsafe {
                 written_by(r * o, |y| {
-                    sgemm_prepacked(r, o, i, View::rows(xs.as_ptr(), i), wt, y, o)
+                    sgemm_prepacked(r, o, i, View::rows(xs.as_ptr(), i), wt, y, o, true)
                 })
             })
         })?;

@@ -242,19 +242,29 @@ fn pack_a(a: View, i0: usize, mc: usize, k0: usize, kc: usize, out: &mut Vec<f32
 /// `B = Wᵀ` of a weight `W [n, k]` (row-major), packed once for [`sgemm_prepacked`]; `None`
 /// without AVX-512 (the fallback multiplies W directly).
 pub(crate) fn prepack_transposed(w: &[f32], n: usize, k: usize) -> Option<Vec<f32>> {
-    if has_avx512() && n > 0 && k > 0 {
-        let mut out = Vec::new();
-        pack_b(View::transposed(w.as_ptr(), k), k, n, &mut out, true);
-        Some(out)
-    } else {
-        None
-    }
+    let mut out = Vec::new();
+    prepack(View::transposed(w.as_ptr(), k), k, n, &mut out, true).then_some(out)
 }
 
-/// `C[m × n] = A[m × k] · B` with B from [`prepack_transposed`].
+/// Packs the `k × n` matrix `b` into `out` for [`sgemm_prepacked`] (serially unless
+/// `parallel`: callers already inside a parallel task pack on their own thread); false, with
+/// `out` untouched, without AVX-512 or for an empty B.
+///
+/// `b` must address a valid `k × n` matrix.
+pub(crate) fn prepack(b: View, k: usize, n: usize, out: &mut Vec<f32>, parallel: bool) -> bool {
+    if !has_avx512() || n == 0 || k == 0 {
+        return false;
+    }
+    pack_b(b, k, n, out, parallel);
+    true
+}
+
+/// `C[m × n] = A[m × k] · B` with B from [`prepack`] (or [`prepack_transposed`]), split over
+/// rayon's pool when `parallel`.
 ///
 /// # Safety
 /// As [`sgemm`] (with `accumulate == false`), `bp` packed for these `k`, `n`; AVX-512 present.
+#[allow(clippy::too_many_arguments)]
 pub(crate) unsafe fn sgemm_prepacked(
     m: usize,
     n: usize,
@@ -263,14 +273,17 @@ pub(crate) unsafe fn sgemm_prepacked(
     bp: &[f32],
     c: *mut f32,
     ldc: usize,
+    parallel: bool,
 ) {
     #[cfg(target_arch = "x86_64")]
     // SAFETY: forwarded contract.
     unsafe {
-        avx512::sgemm_packed(m, n, k, a, bp, c, ldc, false, true)
+        avx512::sgemm_packed(m, n, k, a, bp, c, ldc, false, parallel)
     };
     #[cfg(not(target_arch = "x86_64"))]
-    unreachable!("prepacked weights exist only with the AVX-512 kernel ({m}, {n}, {k}, {ldc})");
+    unreachable!(
+        "prepacked matrices exist only with the AVX-512 kernel ({m}, {n}, {k}, {ldc}, {parallel})"
+    );
 }
 
 thread_local! {
@@ -358,8 +371,16 @@ mod avx512 {
         assert!(bp.len() >= k * panels * NR, "packed B too short");
         let panels_m = m.div_ceil(MR);
         let blocks = blocks(m, parallel);
-        // One task per block of rows, through every K block: one parallel region per product.
-        let run = |blk: usize, apack: &mut Vec<f32>| {
+        // Fewer row blocks than threads (a product of a few rows, e.g. the modulations of
+        // one sample): the column panels are split too, so that no thread sits idle and falls
+        // asleep (waking it again cost more than the product).
+        let threads = if parallel { rayon::current_num_threads().max(1) } else { 1 };
+        let col_groups = if blocks < threads { threads.div_ceil(blocks).min(panels) } else { 1 };
+        // One task per block of rows (and group of column panels), through every K block: one
+        // parallel region per product.
+        let run = |task: usize, apack: &mut Vec<f32>| {
+            let (blk, cg) = (task / col_groups, task % col_groups);
+            let (pj0, pj1) = (cg * panels / col_groups, (cg + 1) * panels / col_groups);
             let i0 = blk * panels_m / blocks * MR;
             let mc = ((blk + 1) * panels_m / blocks * MR).min(m) - i0;
             for k0 in (0..k).step_by(KC) {
@@ -385,7 +406,8 @@ mod avx512 {
                         // SAFETY: the packed panels of rows from i0 + full·MR, kc·MR each.
                         (unsafe { apack.as_ptr().add((pi - full) * kc * MR) }, 1, MR)
                     };
-                    for (pj, bpn) in bk.chunks_exact(kc * NR).enumerate() {
+                    for pj in pj0..pj1 {
+                        let bpn = &bk[pj * kc * NR..(pj + 1) * kc * NR];
                         let j0 = pj * NR;
                         let w = NR.min(n - j0);
                         // SAFETY: the tile (r0.., j0..) of h × w lies inside C, the A panel
@@ -407,13 +429,14 @@ mod avx512 {
                 }
             }
         };
-        if parallel && blocks > 1 {
-            (0..blocks)
+        let tasks = blocks * col_groups;
+        if parallel && tasks > 1 {
+            (0..tasks)
                 .into_par_iter()
-                .for_each_init(|| Reuse::new(&A_PACK), |ap, blk| run(blk, &mut ap.buf));
+                .for_each_init(|| Reuse::new(&A_PACK), |ap, task| run(task, &mut ap.buf));
         } else {
             let mut ap = Reuse::new(&A_PACK);
-            (0..blocks).for_each(|blk| run(blk, &mut ap.buf));
+            (0..tasks).for_each(|task| run(task, &mut ap.buf));
         }
     }
 
@@ -582,9 +605,16 @@ mod tests {
     #[test]
     fn matches_a_naive_product_for_every_layout_and_edge() {
         let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(5);
-        for &(m, n, k) in
-            &[(1, 1, 1), (13, 33, 7), (96, 64, 256), (200, 45, 300), (7, 130, 513), (30, 96, 150)]
-        {
+        for &(m, n, k) in &[
+            (1, 1, 1),
+            (13, 33, 7),
+            (96, 64, 256),
+            (200, 45, 300),
+            (7, 130, 513),
+            (30, 96, 150),
+            (5, 1536, 64),
+            (1, 70, 40),
+        ] {
             let av: Vec<f32> = (0..m * k).map(|_| rng.random_range(-1.0..1.0)).collect();
             let bv: Vec<f32> = (0..k * n).map(|_| rng.random_range(-1.0..1.0)).collect();
             for (ta, tb) in [(false, false), (true, false), (false, true), (true, true)] {
