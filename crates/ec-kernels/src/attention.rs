@@ -13,7 +13,7 @@ use rayon::prelude::*;
 
 use crate::cpu::{SendPtr, View, f32_slice, with_f32, written_by};
 use crate::math;
-use crate::sgemm::{prepack, sgemm, sgemm_prepacked};
+use crate::sgemm::{Epilogue, prepack, sgemm, sgemm_prepacked};
 
 /// `softmax(q·kᵀ/√hd)·v` for every head.
 ///
@@ -107,25 +107,34 @@ unsafe fn mm(
 /// In-place `softmax(scale · row)` of each `t`-long row (`scale > 0`; folding the scale in here
 /// saves a pass over the scores).
 fn softmax_rows(p: &mut [f32], t: usize, scale: f32) {
+    let mut inv = vec![0f32; p.len() / t.max(1)];
+    exp_rows(p, t, scale, &mut inv);
+    for (row, inv) in p.chunks_exact_mut(t).zip(&inv) {
+        row.iter_mut().for_each(|v| *v *= inv);
+    }
+}
+
+/// In place, `row ← exp(scale · (row − max(row)))` for each `t`-long row, and `inv[r]` the
+/// reciprocal of row r's sum: the softmax is `inv[r] · row` (`scale > 0`).
+fn exp_rows(p: &mut [f32], t: usize, scale: f32, inv: &mut [f32]) {
     #[cfg(target_arch = "x86_64")]
     if crate::sgemm::has_avx512() {
         // SAFETY: AVX-512 detected.
-        return unsafe { softmax_rows_x16(p, t, scale) };
+        return unsafe { exp_rows_x16(p, t, scale, inv) };
     }
-    for row in p.chunks_exact_mut(t) {
+    for (row, inv) in p.chunks_exact_mut(t).zip(inv) {
         let max = row.iter().copied().fold(f32::NEG_INFINITY, f32::max);
         row.iter_mut().for_each(|v| *v = math::exp((*v - max) * scale));
-        let inv = 1.0 / row.iter().sum::<f32>();
-        row.iter_mut().for_each(|v| *v *= inv);
+        *inv = 1.0 / row.iter().sum::<f32>();
     }
 }
 
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx512f")]
-fn softmax_rows_x16(p: &mut [f32], t: usize, scale: f32) {
+fn exp_rows_x16(p: &mut [f32], t: usize, scale: f32, inv: &mut [f32]) {
     use std::arch::x86_64::*;
     let mask = |j: usize| math::x16::lanes(t, j);
-    for row in p.chunks_exact_mut(t) {
+    for (row, inv) in p.chunks_exact_mut(t).zip(inv) {
         let ptr = row.as_mut_ptr();
         // SAFETY: masked lanes stay inside the row of t elements.
         unsafe {
@@ -141,20 +150,11 @@ fn softmax_rows_x16(p: &mut [f32], t: usize, scale: f32) {
             for j in (0..t).step_by(16) {
                 let m = mask(j);
                 let x = _mm512_mul_ps(_mm512_sub_ps(_mm512_maskz_loadu_ps(m, ptr.add(j)), mx), sc);
-                let e = math::x16::exp(x);
-                let e = _mm512_maskz_mov_ps(m, e);
+                let e = _mm512_maskz_mov_ps(m, math::x16::exp(x));
                 sum = _mm512_add_ps(sum, e);
                 _mm512_mask_storeu_ps(ptr.add(j), m, e);
             }
-            let inv = _mm512_set1_ps(1.0 / _mm512_reduce_add_ps(sum));
-            for j in (0..t).step_by(16) {
-                let m = mask(j);
-                _mm512_mask_storeu_ps(
-                    ptr.add(j),
-                    m,
-                    _mm512_mul_ps(_mm512_maskz_loadu_ps(m, ptr.add(j)), inv),
-                );
-            }
+            *inv = 1.0 / _mm512_reduce_add_ps(sum);
         }
     }
 }
@@ -169,6 +169,7 @@ fn forward_blocked(x: &[f32], dm: Dims) -> Option<Vec<f32>> {
     let Dims { b, t, d, heads, hd } = dm;
     let task = |bufs: &mut [Vec<f32>; 3], u: usize, out: SendPtr| {
         let [kt, vp, scores] = bufs;
+        let mut inv = [0f32; ROW_BLOCK];
         let (bi, h) = (u / heads, u % heads);
         let [q, k, v] = dm.qkv_offsets(bi, h);
         let o = dm.out_offset(bi, h);
@@ -186,10 +187,13 @@ fn forward_blocked(x: &[f32], dm: Dims) -> Option<Vec<f32>> {
             // task alone writes head h's hd columns of sample bi's output rows (stride d).
             unsafe {
                 let qv = View::rows(x.as_ptr().add(q + r0 * 3 * d), 3 * d);
-                sgemm_prepacked(rows, t, hd, qv, kt, blk.as_mut_ptr(), t, false);
-                softmax_rows(blk, t, dm.scale());
+                sgemm_prepacked(rows, t, hd, qv, kt, blk.as_mut_ptr(), t, false, Epilogue::None);
+                // Unnormalised: each output row is scaled by its 1/sum instead (hd values
+                // rather than t).
+                exp_rows(blk, t, dm.scale(), &mut inv);
                 let pv = View::rows(blk.as_ptr(), t);
-                sgemm_prepacked(rows, hd, t, pv, vp, out.at(o + r0 * d), d, false);
+                let o = out.at(o + r0 * d);
+                sgemm_prepacked(rows, hd, t, pv, vp, o, d, false, Epilogue::RowScale(&inv));
             }
         }
     };

@@ -9,7 +9,7 @@ use candle_core::{CpuStorage, CustomOp2, CustomOp3, Error, Layout, Result, Shape
 use rayon::prelude::*;
 
 use crate::cpu::{View, f32_slice, with_f32, written_by};
-use crate::sgemm::{prepack_transposed, sgemm, sgemm_prepacked};
+use crate::sgemm::{Epilogue, prepack_transposed, sgemm, sgemm_prepacked};
 use std::sync::Arc;
 
 /// `x·Wᵀ (+ b)` over the last axis.
@@ -65,23 +65,44 @@ impl PackedLinear {
 
     /// `x·Wᵀ (+ b)` over the last axis, as [`linear`].
     pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
-        let Some(packed) = &self.packed else {
-            return linear(x, &self.w, self.b.as_ref());
-        };
-        let Packed { wt, bias } = &**packed;
+        match &self.packed {
+            None => linear(x, &self.w, self.b.as_ref()),
+            Some(p) => {
+                let epilogue = p.bias.as_deref().map_or(Epilogue::None, Epilogue::Bias);
+                self.packed_forward(p, x, epilogue)
+            }
+        }
+    }
+
+    /// `gelu(x·Wᵀ + b)` (exact GELU), as [`crate::bias_gelu`] of [`linear`] without the bias;
+    /// with the kernel, the bias and GELU are applied to each tile before it is stored.
+    pub fn forward_gelu(&self, x: &Tensor) -> Result<Tensor> {
+        let b = self
+            .b
+            .as_ref()
+            .ok_or_else(|| Error::Msg("packed linear: forward_gelu needs a bias".into()))?;
+        match &self.packed {
+            None => crate::bias_gelu(&linear(x, &self.w, None)?, b),
+            Some(p) => {
+                let bias = p.bias.as_deref().unwrap_or_default();
+                self.packed_forward(p, x, Epilogue::BiasGelu(bias))
+            }
+        }
+    }
+
+    fn packed_forward(&self, p: &Packed, x: &Tensor, epilogue: Epilogue) -> Result<Tensor> {
         let (r, i, o) = sizes(x.shape(), self.w.shape(), self.b.as_ref().map(|b| b.shape()))?;
         let x = x.contiguous()?;
-        let mut y = with_f32(&x, "packed linear input", |xs| {
-            // SAFETY: x is r × i; the packed Wᵀ is i × o; y is r × o, written whole.
+        let y = with_f32(&x, "packed linear input", |xs| {
+            // SAFETY: x is r × i; the packed Wᵀ is i × o; y is r × o, written whole; a bias
+            // has o values (checked by `new`).
             Ok(unsafe {
                 written_by(r * o, |y| {
-                    sgemm_prepacked(r, o, i, View::rows(xs.as_ptr(), i), wt, y, o, true)
+                    let a = View::rows(xs.as_ptr(), i);
+                    sgemm_prepacked(r, o, i, a, &p.wt, y, o, true, epilogue)
                 })
             })
         })?;
-        if let Some(b) = bias {
-            add_bias(&mut y, b);
-        }
         Tensor::from_vec(y, out_shape(x.shape(), o), x.device())
     }
 }
@@ -348,8 +369,17 @@ mod tests {
                     want.flatten_all()?.to_vec1::<f32>()?
                 );
             }
+            // Bias and GELU in the epilogue: the same as the separate fused op, bit for bit.
+            let want = crate::bias_gelu(&linear(&x, &w, None)?, &b)?;
+            let got = PackedLinear::new(&w, Some(&b))?.forward_gelu(&x)?;
+            assert_eq!(got.flatten_all()?.to_vec1::<f32>()?, want.flatten_all()?.to_vec1::<f32>()?);
         }
         assert!(PackedLinear::new(&uniform(&[4, 3], 1)?, Some(&uniform(&[5], 2)?)).is_err());
+        assert!(
+            PackedLinear::new(&uniform(&[4, 3], 1)?, None)?
+                .forward_gelu(&uniform(&[2, 3], 1)?)
+                .is_err()
+        );
         Ok(())
     }
 

@@ -10,7 +10,30 @@ use std::sync::Mutex;
 use candle_core::{CpuStorage, CustomOp3, Error, Layout, Result, Shape, Tensor};
 use rayon::prelude::*;
 
-use crate::cpu::{SendPtr, f32_slice, with_f32};
+use crate::cpu::{SendPtr, f32_slice, with_f32, written_by};
+
+/// Rows per parallel task: a task of one 256-wide row cost more to schedule than to run.
+const ROWS_PER_TASK: usize = 16;
+
+/// Mean and biased variance of `x`, summed in 16 interleaved lanes (vectorised; the order is
+/// fixed, so the result is deterministic).
+pub(crate) fn mean_var(x: &[f32]) -> (f32, f32) {
+    fn lanes_sum(x: &[f32], f: impl Fn(f32) -> f32) -> f32 {
+        let mut acc = [0f32; 16];
+        let chunks = x.chunks_exact(16);
+        let rest = chunks.remainder();
+        for c in chunks {
+            for (a, v) in acc.iter_mut().zip(c) {
+                *a += f(*v);
+            }
+        }
+        acc.iter().sum::<f32>() + rest.iter().map(|v| f(*v)).sum::<f32>()
+    }
+    let n = x.len().max(1) as f32;
+    let mean = lanes_sum(x, |v| v) / n;
+    let var = lanes_sum(x, |v| (v - mean) * (v - mean)) / n;
+    (mean, var)
+}
 
 /// `LN(x)·(1 + scale) + shift`, LN over the last axis with the biased variance and `eps`.
 ///
@@ -100,20 +123,31 @@ impl CustomOp3 for LnModulate {
         let shift = f32_slice(s3, l3, "ln_modulate shift")?;
         let d = gr.d;
         let rows_per_step = gr.n * gr.h;
-        let mut out = vec![0f32; x.len()];
-        let mut stats = vec![[0f32; 2]; x.len() / d];
-        out.par_chunks_mut(d).zip(stats.par_iter_mut()).enumerate().for_each(|(r, (y, st))| {
-            let g = (r / rows_per_step) * gr.h + r % gr.h;
-            let xr = &x[r * d..(r + 1) * d];
-            let mean = xr.iter().sum::<f32>() / d as f32;
-            let var = xr.iter().map(|v| (v - mean) * (v - mean)).sum::<f32>() / d as f32;
-            let rstd = 1.0 / (var + self.eps).sqrt();
-            let (sc, sh) = (&scale[g * d..(g + 1) * d], &shift[g * d..(g + 1) * d]);
-            for i in 0..d {
-                y[i] = (xr[i] - mean) * rstd * (1.0 + sc[i]) + sh[i];
-            }
-            *st = [mean, rstd];
-        });
+        let rows = x.len() / d.max(1);
+        let mut stats = vec![[0f32; 2]; rows];
+        // SAFETY: every task writes all d values of each of its rows (chunks of ROWS_PER_TASK
+        // rows partition 0..rows).
+        let out = unsafe {
+            written_by(x.len(), |op| {
+                let op = SendPtr::from_raw(op);
+                stats.par_chunks_mut(ROWS_PER_TASK).enumerate().for_each(|(c, st)| {
+                    for (k, st) in st.iter_mut().enumerate() {
+                        let r = c * ROWS_PER_TASK + k;
+                        let g = (r / rows_per_step) * gr.h + r % gr.h;
+                        let xr = &x[r * d..(r + 1) * d];
+                        let (mean, var) = mean_var(xr);
+                        let rstd = 1.0 / (var + self.eps).sqrt();
+                        let (sc, sh) = (&scale[g * d..(g + 1) * d], &shift[g * d..(g + 1) * d]);
+                        // SAFETY: row r of the output, d values, written by this task only.
+                        let y = std::slice::from_raw_parts_mut(op.at(r * d), d);
+                        for i in 0..d {
+                            y[i] = (xr[i] - mean) * rstd * (1.0 + sc[i]) + sh[i];
+                        }
+                        *st = [mean, rstd];
+                    }
+                });
+            })
+        };
         *lock(&self.stats)? = Some(stats);
         Ok((CpuStorage::F32(out), l1.shape().clone()))
     }

@@ -7,7 +7,7 @@ use candle_core::{
 };
 use rayon::prelude::*;
 
-use crate::cpu::{SendPtr, f32_slice, with_f32};
+use crate::cpu::{SendPtr, f32_slice, with_f32, written_by};
 use crate::math;
 use crate::norm::Groups;
 
@@ -249,14 +249,26 @@ impl CustomOp3 for GatedResidual {
         let gate = f32_slice(s3, l3, "gated_residual gate")?;
         let d = gr.d;
         let rows_per_step = gr.n * gr.h;
-        let mut out = vec![0f32; x.len()];
-        out.par_chunks_mut(d).enumerate().for_each(|(r, o)| {
-            let g = (r / rows_per_step) * gr.h + r % gr.h;
-            let (xr, yr, gt) = (&x[r * d..(r + 1) * d], &y[r * d..(r + 1) * d], &gate[g * d..]);
-            for i in 0..d {
-                o[i] = xr[i] + gt[i] * yr[i];
-            }
-        });
+        let rows = x.len() / d.max(1);
+        // SAFETY: the tasks' row chunks partition 0..rows and each writes all d values of
+        // its rows.
+        let out = unsafe {
+            written_by(x.len(), |op| {
+                let op = SendPtr::from_raw(op);
+                (0..rows.div_ceil(ROWS_PER_TASK)).into_par_iter().for_each(|c| {
+                    for r in c * ROWS_PER_TASK..((c + 1) * ROWS_PER_TASK).min(rows) {
+                        let g = (r / rows_per_step) * gr.h + r % gr.h;
+                        let (xr, yr) = (&x[r * d..(r + 1) * d], &y[r * d..(r + 1) * d]);
+                        let gt = &gate[g * d..(g + 1) * d];
+                        // SAFETY: row r of the output, written by this task only.
+                        let o = std::slice::from_raw_parts_mut(op.at(r * d), d);
+                        for i in 0..d {
+                            o[i] = xr[i] + gt[i] * yr[i];
+                        }
+                    }
+                });
+            })
+        };
         Ok((CpuStorage::F32(out), l1.shape().clone()))
     }
 

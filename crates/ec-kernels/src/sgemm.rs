@@ -21,6 +21,19 @@ const KC: usize = 128;
 /// Most rows per task (a multiple of MR).
 const MC: usize = 96;
 
+/// What the kernel does to a finished tile of C before storing it (after the last K block),
+/// while it is still in registers: no extra pass over C.
+#[derive(Clone, Copy)]
+pub(crate) enum Epilogue<'a> {
+    None,
+    /// `c += bias[j]` (one value per column).
+    Bias(&'a [f32]),
+    /// `c = gelu(c + bias[j])` (exact GELU).
+    BiasGelu(&'a [f32]),
+    /// `c *= scale[i]` (one value per row).
+    RowScale(&'a [f32]),
+}
+
 /// Blocks of 12-row panels for `m` rows: a multiple of the thread count (when `parallel`),
 /// each of at most [`MC`] rows. Block `i` of `n` covers panels `i·P/n .. (i+1)·P/n`, so block
 /// sizes differ by at most one panel: at 245 rows (sampling at batch 1) two threads get 10 and
@@ -259,11 +272,12 @@ pub(crate) fn prepack(b: View, k: usize, n: usize, out: &mut Vec<f32>, parallel:
     true
 }
 
-/// `C[m × n] = A[m × k] · B` with B from [`prepack`] (or [`prepack_transposed`]), split over
-/// rayon's pool when `parallel`.
+/// `C[m × n] = epilogue(A[m × k] · B)` with B from [`prepack`] (or [`prepack_transposed`]),
+/// split over rayon's pool when `parallel`.
 ///
 /// # Safety
-/// As [`sgemm`] (with `accumulate == false`), `bp` packed for these `k`, `n`; AVX-512 present.
+/// As [`sgemm`] (with `accumulate == false`), `bp` packed for these `k`, `n`; AVX-512 present;
+/// a bias holds at least `n` values, a row scale at least `m`.
 #[allow(clippy::too_many_arguments)]
 pub(crate) unsafe fn sgemm_prepacked(
     m: usize,
@@ -274,15 +288,17 @@ pub(crate) unsafe fn sgemm_prepacked(
     c: *mut f32,
     ldc: usize,
     parallel: bool,
+    epilogue: Epilogue,
 ) {
     #[cfg(target_arch = "x86_64")]
     // SAFETY: forwarded contract.
     unsafe {
-        avx512::sgemm_packed(m, n, k, a, bp, c, ldc, false, parallel)
+        avx512::sgemm_packed(m, n, k, a, bp, c, ldc, false, parallel, epilogue)
     };
     #[cfg(not(target_arch = "x86_64"))]
     unreachable!(
-        "prepacked matrices exist only with the AVX-512 kernel ({m}, {n}, {k}, {ldc}, {parallel})"
+        "prepacked matrices exist only with the AVX-512 kernel ({m}, {n}, {k}, {ldc}, {parallel}, {})",
+        matches!(epilogue, Epilogue::None)
     );
 }
 
@@ -347,7 +363,9 @@ mod avx512 {
         let mut bpack = Reuse::new(&B_PACK);
         pack_b(b, k, n, &mut bpack.buf, parallel);
         // SAFETY: forwarded contract; bpack holds B packed for (k, n).
-        unsafe { sgemm_packed(m, n, k, a, &bpack.buf, c, ldc, accumulate, parallel) };
+        unsafe {
+            sgemm_packed(m, n, k, a, &bpack.buf, c, ldc, accumulate, parallel, Epilogue::None)
+        };
     }
 
     /// [`sgemm`] with B already packed by [`super::pack_b`] for these `k` and `n`.
@@ -365,8 +383,14 @@ mod avx512 {
         ldc: usize,
         accumulate: bool,
         parallel: bool,
+        epilogue: Epilogue,
     ) {
         let c = CPtr(c);
+        match epilogue {
+            Epilogue::None => {}
+            Epilogue::Bias(b) | Epilogue::BiasGelu(b) => assert!(b.len() >= n, "bias too short"),
+            Epilogue::RowScale(s) => assert!(s.len() >= m, "row scale too short"),
+        }
         let panels = n.div_ceil(NR);
         assert!(bp.len() >= k * panels * NR, "packed B too short");
         let panels_m = m.div_ceil(MR);
@@ -386,6 +410,7 @@ mod avx512 {
             for k0 in (0..k).step_by(KC) {
                 let kc = KC.min(k - k0);
                 let acc = accumulate || k0 > 0;
+                let epi = if k0 + kc == k { epilogue } else { Epilogue::None };
                 let bk = &bp[k0 * panels * NR..(k0 + kc) * panels * NR];
                 // A is read in place (either layout), but for a last, partial panel, packed
                 // zero-padded so that the kernel never reads past A. (Packing row-major A cost a
@@ -423,6 +448,7 @@ mod avx512 {
                                 h,
                                 w,
                                 acc,
+                                Tail { epi, r0, j0 },
                             )
                         };
                     }
@@ -502,6 +528,14 @@ mod avx512 {
         cs: usize,
     }
 
+    /// The epilogue of a tile and where the tile lies in C (row `r0`, column `j0`).
+    #[derive(Clone, Copy)]
+    struct Tail<'a> {
+        epi: Epilogue<'a>,
+        r0: usize,
+        j0: usize,
+    }
+
     /// One `h × w` (≤ 12 × 32) tile of C from an A panel and a packed B panel.
     #[target_feature(enable = "avx512f")]
     #[allow(clippy::too_many_arguments)]
@@ -514,6 +548,7 @@ mod avx512 {
         h: usize,
         w: usize,
         accumulate: bool,
+        tail: Tail,
     ) {
         // Twelve rows of two zmm accumulators, named so that they stay in registers (an array
         // indexed in a loop is kept on the stack).
@@ -554,6 +589,22 @@ mod avx512 {
                     let p = row.add(16 * half);
                     let v =
                         if accumulate { _mm512_add_ps(v, _mm512_maskz_loadu_ps(m, p)) } else { v };
+                    let col = tail.j0 + 16 * half;
+                    // SAFETY: the bias has n ≥ col + (lanes of m) values, the row scale m
+                    // rows (checked by sgemm_packed).
+                    let v = match tail.epi {
+                        Epilogue::None => v,
+                        Epilogue::Bias(b) => {
+                            _mm512_add_ps(v, _mm512_maskz_loadu_ps(m, b.as_ptr().add(col)))
+                        }
+                        Epilogue::BiasGelu(b) => {
+                            let u = _mm512_add_ps(v, _mm512_maskz_loadu_ps(m, b.as_ptr().add(col)));
+                            crate::math::x16::gelu_and_grad(u).0
+                        }
+                        Epilogue::RowScale(s) => {
+                            _mm512_mul_ps(v, _mm512_set1_ps(*s.get_unchecked(tail.r0 + r)))
+                        }
+                    };
                     _mm512_mask_storeu_ps(p, m, v);
                 }
             }

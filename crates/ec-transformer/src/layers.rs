@@ -89,26 +89,24 @@ pub(crate) struct Mlp {
 /// `Linear → GELU → Linear` with both weights packed once, for inference on fixed weights.
 #[derive(Debug, Clone)]
 pub(crate) struct FrozenMlp {
-    /// The first Linear without its bias (added in the fused GELU), its bias, the second.
+    /// The first Linear (its bias and the GELU applied in the product's epilogue), the second.
     fc1: ec_kernels::PackedLinear,
-    bias1: Tensor,
     fc2: ec_kernels::PackedLinear,
 }
 
 impl FrozenMlp {
     pub(crate) fn new(fc1: &Linear, fc2: &Linear) -> Result<Self> {
-        let bias1 = fc1.bias().cloned().ok_or_else(|| {
-            candle_core::Error::Msg("frozen MLP: the first Linear has no bias".into())
-        })?;
+        if fc1.bias().is_none() {
+            return Err(candle_core::Error::Msg("frozen MLP: the first Linear has no bias".into()));
+        }
         Ok(Self {
-            fc1: ec_kernels::PackedLinear::new(fc1.weight(), None)?,
-            bias1,
+            fc1: ec_kernels::PackedLinear::new(fc1.weight(), fc1.bias())?,
             fc2: ec_kernels::PackedLinear::new(fc2.weight(), fc2.bias())?,
         })
     }
 
     pub(crate) fn forward(&self, x: &Tensor) -> Result<Tensor> {
-        self.fc2.forward(&ec_kernels::bias_gelu(&self.fc1.forward(x)?, &self.bias1)?)
+        self.fc2.forward(&self.fc1.forward_gelu(x)?)
     }
 }
 
