@@ -400,10 +400,13 @@ mod tests {
         };
         let fused = run(ec_transformer::Kernels::Fused);
         let reference = run(ec_transformer::Kernels::Reference);
+        let mut worst = 0f32;
         for (step, (a, b)) in fused.iter().zip(&reference).enumerate() {
             assert!((a - b).abs() <= 1e-4 * b.abs().max(1.0), "step {step}: {a} vs {b}");
+            worst = worst.max((a - b).abs() / b.abs().max(1.0));
         }
         assert_ne!(fused[0], fused[11], "the run trains");
+        println!("fused {fused:?}\nreference {reference:?}\nworst relative difference {worst:e}");
     }
 
     #[test]
