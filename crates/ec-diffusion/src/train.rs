@@ -193,7 +193,11 @@ impl Trainer {
                 *e = if self.step < self.cfg.ema_start {
                     v.as_tensor().copy()?
                 } else {
-                    ((&*e * self.cfg.ema_decay)? + (v.as_tensor() * (1.0 - self.cfg.ema_decay))?)?
+                    // Detached: an op on the Var is recorded for backprop, and each EMA would
+                    // then hold the graph of all earlier ones (a leak of ~3 MB per step of
+                    // the cpu preset, found as an out-of-memory kill at step 20,700).
+                    let (e, v) = (e.detach(), v.as_tensor().detach());
+                    ((e * self.cfg.ema_decay)? + (v * (1.0 - self.cfg.ema_decay))?)?
                 };
             }
         }
@@ -407,6 +411,20 @@ mod tests {
         }
         assert_ne!(fused[0], fused[11], "the run trains");
         println!("fused {fused:?}\nreference {reference:?}\nworst relative difference {worst:e}");
+    }
+
+    #[test]
+    fn the_ema_holds_no_graph_of_earlier_updates() {
+        // small_cfg: EMA every 2 steps, averaging from step 4; 10 steps make 3 averaged updates.
+        let s = setup();
+        let (vm, net) = model(&s.net_cfg, 3);
+        let mut t = Trainer::new(small_cfg(), &vm).expect("trainer");
+        for _ in 0..10 {
+            t.train_step(&s.diffusion, &net, &s.data, &Device::Cpu).expect("step");
+        }
+        for (name, e) in t.ema_tensors() {
+            assert!(!e.track_op(), "EMA of {name} records ops (it would keep every earlier EMA)");
+        }
     }
 
     #[test]
