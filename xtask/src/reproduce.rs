@@ -264,7 +264,8 @@ fn env_cfg(task: Task, n: usize, s: &Sizes) -> PushEnvConfig {
 /// Tokens of one denoiser window: the action token plus every entity of every horizon step.
 fn tokens(method: Method, cfg: &PushEnvConfig, s: &Sizes) -> f64 {
     let per_step = match method {
-        Method::Dlp => 2 * if s.dlp_preset == "paper" { 24 } else { 12 },
+        // Two views of the DLP preset's M particles.
+        Method::Dlp => 2 * ec_dlp::Config::preset(s.dlp_preset).map_or(24, |c| c.n_kp_enc),
         Method::Gt => cfg.num_objects + 1,
     };
     (1 + 5 * per_step) as f64

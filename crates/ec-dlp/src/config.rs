@@ -119,16 +119,19 @@ impl Config {
     ///   the heatmap is still 4×4 per patch;
     /// - glimpse 16 = round(0.25 · 63) (the paper's anchor 0.25), about 3× a cube: room for
     ///   the offsets the encoder predicts and a little context;
-    /// - L = 24, M = 12: up to 6 cubes plus a few particles for the arm, with the 50% margin
-    ///   the paper's 24 particles leave for 6 cubes;
-    /// - networks about 4× narrower than the paper's (candle's conv backward on CPU is
-    ///   15–20× slower than PyTorch's).
+    /// - L = 32, M = 24, as the paper: the variance filter ranks patches by how sharp their
+    ///   heatmap is, and with 12 anchors the table borders and arm edges took the slots of the
+    ///   3–6 cubes (38% of cubes covered after 52 minutes);
+    /// - `beta_kl` 0.025 = 0.1 · (64/128)²: the reconstruction sums 4× fewer pixels than at
+    ///   128 px while the per-particle KLs do not shrink, and at 0.1 the attribute posterior
+    ///   collapsed to the prior (offset, scale and depth KL exactly 0 for 1,700 steps);
+    /// - networks about 4× narrower than the paper's (CPU time).
     pub fn cpu() -> Self {
         Self {
             image_size: 64,
             patch_size: 8,
-            n_kp_prior: 24,
-            n_kp_enc: 12,
+            n_kp_prior: 32,
+            n_kp_enc: 24,
             glimpse_size: 16,
             prior_channels: vec![8, 16],
             particle_channels: vec![8, 16, 32],
@@ -141,6 +144,7 @@ impl Config {
             bg_channels: vec![8, 16, 32],
             bg_hidden: vec![128, 64],
             bg_fc: vec![32, 64, 128],
+            beta_kl: 0.025,
             batch: 16,
             ..Self::paper()
         }
@@ -321,7 +325,7 @@ mod tests {
     #[test]
     fn invalid_configs_say_what_is_wrong() {
         let mut c = Config::cpu();
-        c.n_kp_enc = 30;
+        c.n_kp_enc = c.n_kp_prior + 1;
         assert!(c.validate().expect_err("M > L").contains("n_kp_enc"));
         let mut c = Config::cpu();
         c.patch_size = 7;

@@ -637,14 +637,14 @@ mod tests {
         let x = Tensor::rand(0f32, 1.0, (2, 3, 64, 64), &Device::Cpu)?;
         let mut rng = ChaCha8Rng::seed_from_u64(0);
         let o = model.forward(&x, Phase { warmup: true, noisy: true }, Some(&mut rng))?;
-        assert_eq!(o.kp_p.dims(), &[2, 24, 2]);
-        assert_eq!(o.z.dims(), &[2, 12, 2]);
-        assert_eq!(o.obj_on.dims(), &[2, 12, 1]);
-        assert_eq!(o.z_f.dims(), &[2, 12, 4]);
-        assert_eq!(o.glimpses.dims(), &[2, 12, 3, 16, 16]);
-        assert_eq!(o.dec_rgb.dims(), &[2, 12, 3, 16, 16]);
+        assert_eq!(o.kp_p.dims(), &[2, 32, 2]);
+        assert_eq!(o.z.dims(), &[2, 24, 2]);
+        assert_eq!(o.obj_on.dims(), &[2, 24, 1]);
+        assert_eq!(o.z_f.dims(), &[2, 24, 4]);
+        assert_eq!(o.glimpses.dims(), &[2, 24, 3, 16, 16]);
+        assert_eq!(o.dec_rgb.dims(), &[2, 24, 3, 16, 16]);
         assert_eq!(o.rec.dims(), &[2, 3, 64, 64]);
-        assert_eq!(model.encode(&x)?.dims(), &[2, 12, 10]);
+        assert_eq!(model.encode(&x)?.dims(), &[2, 24, 10]);
         // Proposals are sorted and lie in the image.
         let kp = o.kp_p.flatten_all()?.to_vec1::<f32>()?;
         assert!(kp.iter().all(|v| (-1.0..=1.0).contains(v)));

@@ -436,6 +436,8 @@ mod tests {
             batch: 4,
             warmup_epochs: 0,
             noisy_epochs: 0,
+            // The overfit and resume tests were tuned with the paper's weight.
+            beta_kl: 0.1,
             ..Config::cpu()
         }
     }
