@@ -188,7 +188,8 @@ impl Diffusion {
         seed: u64,
     ) -> Result<Tensor> {
         ec_kernels::on_pool(|| {
-            let (dev, b, shape) = (state.device(), state.dim(0)?, self.plan_shape(state)?);
+            let (dev, shape) = (state.device(), self.plan_shape(state)?);
+            let b = shape.0;
             let mut rng = ChaCha8Rng::seed_from_u64(seed);
             let mut x =
                 self.apply_conditioning(&Self::normal(shape, &mut rng, dev)?, state, goal)?;
@@ -226,7 +227,8 @@ impl Diffusion {
             if steps == 0 || steps > s.steps {
                 candle_core::bail!("DDIM needs 1..={} steps, got {steps}", s.steps);
             }
-            let (dev, b, shape) = (state.device(), state.dim(0)?, self.plan_shape(state)?);
+            let (dev, shape) = (state.device(), self.plan_shape(state)?);
+            let b = shape.0;
             let mut rng = ChaCha8Rng::seed_from_u64(seed);
             let mut x =
                 self.apply_conditioning(&Self::normal(shape, &mut rng, dev)?, state, goal)?;

@@ -29,6 +29,10 @@ pub(crate) fn with_f32<R>(
     }
 }
 
+/// Rows per rayon task of the row-parallel kernels (`ln_modulate`, `gated_residual`,
+/// `bias_gelu`): a task of one 256-wide row cost more to schedule than to run.
+pub(crate) const ROWS_PER_TASK: usize = 16;
+
 /// A raw pointer rayon tasks can share. Every task must write a part of the buffer no other
 /// task touches; the buffer must outlive the parallel region.
 #[derive(Clone, Copy)]

@@ -10,14 +10,11 @@ use std::sync::Mutex;
 use candle_core::{CpuStorage, CustomOp3, Error, Layout, Result, Shape, Tensor};
 use rayon::prelude::*;
 
-use crate::cpu::{SendPtr, f32_slice, with_f32, written_by};
-
-/// Rows per parallel task: a task of one 256-wide row cost more to schedule than to run.
-const ROWS_PER_TASK: usize = 16;
+use crate::cpu::{ROWS_PER_TASK, SendPtr, f32_slice, with_f32, written_by};
 
 /// Mean and biased variance of `x`, summed in 16 interleaved lanes (vectorised; the order is
 /// fixed, so the result is deterministic).
-pub(crate) fn mean_var(x: &[f32]) -> (f32, f32) {
+fn mean_var(x: &[f32]) -> (f32, f32) {
     fn lanes_sum(x: &[f32], f: impl Fn(f32) -> f32) -> f32 {
         let mut acc = [0f32; 16];
         let chunks = x.chunks_exact(16);

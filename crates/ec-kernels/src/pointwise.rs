@@ -7,12 +7,9 @@ use candle_core::{
 };
 use rayon::prelude::*;
 
-use crate::cpu::{SendPtr, f32_slice, with_f32, written_by};
+use crate::cpu::{ROWS_PER_TASK, SendPtr, f32_slice, with_f32, written_by};
 use crate::math;
 use crate::norm::Groups;
-
-/// Rows per rayon task of the row-parallel kernels.
-const ROWS_PER_TASK: usize = 16;
 
 const FRAC_1_SQRT_2: f32 = std::f32::consts::FRAC_1_SQRT_2;
 /// 1/√(2π)

@@ -296,10 +296,10 @@ pub(crate) unsafe fn sgemm_prepacked(
         avx512::sgemm_packed(m, n, k, a, bp, c, ldc, false, parallel, epilogue)
     };
     #[cfg(not(target_arch = "x86_64"))]
-    unreachable!(
-        "prepacked matrices exist only with the AVX-512 kernel ({m}, {n}, {k}, {ldc}, {parallel}, {})",
-        matches!(epilogue, Epilogue::None)
-    );
+    {
+        let _ = (m, n, k, a, bp, c, ldc, parallel, epilogue);
+        unreachable!("prepacked matrices exist only with the AVX-512 kernel");
+    }
 }
 
 thread_local! {
