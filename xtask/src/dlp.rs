@@ -40,6 +40,9 @@ pub struct TrainDlpArgs {
     /// Model preset: `cpu` (64×64) or `paper` (128×128).
     #[arg(long, default_value = "cpu")]
     pub preset: String,
+    /// A full model config as JSON (the `config.json` a run writes), instead of --preset.
+    #[arg(long, conflicts_with = "preset")]
+    pub config: Option<PathBuf>,
     /// Epochs in total (a resumed run continues up to this).
     #[arg(long, default_value_t = 60)]
     pub epochs: usize,
@@ -138,7 +141,13 @@ pub fn train_dlp(a: TrainDlpArgs) -> Result<()> {
         trim_log(&a.out.join(LOG_FILE), t.step)?;
         (t, vm, m)
     } else {
-        let mut cfg = Config::preset(&a.preset).map_err(anyhow::Error::msg)?;
+        let mut cfg = match &a.config {
+            Some(p) => serde_json::from_slice::<Config>(
+                &std::fs::read(p).with_context(|| format!("reading {}", p.display()))?,
+            )
+            .with_context(|| format!("{}: not a DLP config", p.display()))?,
+            None => Config::preset(&a.preset).map_err(anyhow::Error::msg)?,
+        };
         if let Some(b) = a.batch {
             cfg.batch = b;
         }
@@ -469,8 +478,31 @@ pub struct DlpEvalArgs {
     pub radius: f32,
 }
 
-/// Held-out PSNR and cube coverage: for every cube whose centre projects into the image, is
-/// there a particle with transparency > 0.5 within `radius` pixels?
+/// Whether object `j`'s colour shows at pixel (row, col) of a u8 CHW image or one of its 8
+/// neighbours: some pixel's RGB points the way of the palette colour (cosine > 0.95; shading
+/// scales brightness, not hue) and is not black. Table, floor and arm are grey, so an
+/// occluded cube fails.
+fn colour_visible(img: &[u8], r: usize, row: f32, col: f32, colour: [f32; 3]) -> bool {
+    let (ri, ci) = (row.round() as i64, col.round() as i64);
+    let norm = |v: [f32; 3]| (v[0] * v[0] + v[1] * v[1] + v[2] * v[2]).sqrt();
+    (-1..=1).any(|dy| {
+        (-1..=1).any(|dx| {
+            let (y, x) = (ri + dy, ci + dx);
+            if y < 0 || x < 0 || y as usize >= r || x as usize >= r {
+                return false;
+            }
+            let at = |ch: usize| f32::from(img[(ch * r + y as usize) * r + x as usize]) / 255.0;
+            let p = [at(0), at(1), at(2)];
+            let dot = p[0] * colour[0] + p[1] * colour[1] + p[2] * colour[2];
+            norm(p) > 0.1 && dot > 0.95 * norm(p) * norm(colour)
+        })
+    })
+}
+
+/// Held-out PSNR and cube coverage: for every visible cube (its colour shows at its
+/// projected centre), is there a particle with transparency > 0.5 within `radius` pixels?
+/// Cubes whose centre projects into the image but is hidden (by the arm, mostly) are
+/// counted separately.
 pub fn dlp_eval(a: DlpEvalArgs) -> Result<()> {
     pin_threads();
     let dev = Device::Cpu;
@@ -481,7 +513,24 @@ pub fn dlp_eval(a: DlpEvalArgs) -> Result<()> {
     let cams = ec_render::Camera::paper_views();
     let n = val.len().min(a.images);
     let r = cfg.image_size;
-    let (mut se, mut covered, mut cubes) = (0f64, 0usize, 0usize);
+    let (mut se, mut covered, mut cubes, mut hidden) = (0f64, 0usize, 0usize, 0usize);
+    let (mut chroma_x, mut chroma_rec) = (0f64, 0f64);
+    // Object j has palette colour j % num_colors (None in random-colour mode: all count).
+    let palettes: Vec<Option<usize>> = datasets
+        .iter()
+        .map(|ds| {
+            match serde_json::from_value::<ec_sim_push::PushEnvConfig>(ds.meta().env.clone()) {
+                Ok(c) => (!c.rand_color).then_some(c.num_colors),
+                Err(e) => {
+                    eprintln!(
+                        "{}: env is not a push env ({e}): every cube counts as visible",
+                        ds.dir().display()
+                    );
+                    None
+                }
+            }
+        })
+        .collect();
     let t0 = Instant::now();
     for start in (0..n).step_by(32) {
         let idx: Vec<usize> = (start..(start + 32).min(n)).collect();
@@ -489,6 +538,14 @@ pub fn dlp_eval(a: DlpEvalArgs) -> Result<()> {
         let o = model.forward(&x, ec_dlp::Phase::NORMAL, None)?;
         let mse = (&x - o.rec.clamp(0.0, 1.0)?)?.sqr()?.mean((1, 2, 3))?.to_vec1::<f32>()?;
         se += mse.iter().map(|&v| f64::from(v)).sum::<f64>();
+        // Colour: mean |RGB − its grey level| of the input and of the reconstruction.
+        let chroma = |t: &Tensor| -> Result<f64> {
+            let t = t.clamp(0.0, 1.0)?;
+            let grey = t.mean_keepdim(1)?;
+            Ok(f64::from(t.broadcast_sub(&grey)?.abs()?.sum_all()?.to_scalar::<f32>()?))
+        };
+        chroma_x += chroma(&x)?;
+        chroma_rec += chroma(&o.rec)?;
         let z = o.z.flatten_all()?.to_vec1::<f32>()?;
         let on = o.obj_on.flatten_all()?.to_vec1::<f32>()?;
         for (b, &i) in idx.iter().enumerate() {
@@ -496,11 +553,18 @@ pub fn dlp_eval(a: DlpEvalArgs) -> Result<()> {
             let ds = &datasets[rf.dataset];
             let poses = ds.read_f32("object_poses", rf.episode, rf.step..rf.step + 1)?;
             let m = cfg.n_kp_enc;
-            for pose in poses.chunks(7) {
+            for (j, pose) in poses.chunks(7).enumerate() {
                 let p = glam::Vec3::new(pose[0], pose[1], pose[2]);
                 // Camera pixels have centres at +0.5; DLP pixel k is centre k.
                 let Some((col, row)) = cams[rf.view].project(p, r as u32) else { continue };
                 let (row, col) = (row - 0.5, col - 0.5);
+                if let Some(nc) = palettes[rf.dataset] {
+                    let colour = ec_sim_push::geometry::PALETTE[j % nc];
+                    if !colour_visible(val.pixels(i), r, row, col, colour) {
+                        hidden += 1;
+                        continue;
+                    }
+                }
                 cubes += 1;
                 let hit = (0..m).any(|k| {
                     let j = b * m + k;
@@ -514,10 +578,44 @@ pub fn dlp_eval(a: DlpEvalArgs) -> Result<()> {
     }
     let psnr = -10.0 * (se / n.max(1) as f64).max(1e-12).log10();
     println!(
-        "{n} held-out images: PSNR {psnr:.2} dB; cubes with a particle (transparency > 0.5) within {} px: {covered}/{cubes} = {:.1}% ({:.1} s)",
+        "{n} held-out images: PSNR {psnr:.2} dB; visible cubes with a particle (transparency > 0.5) within {} px: {covered}/{cubes} = {:.1}% ({hidden} hidden cubes not counted; {:.1} s)",
         a.radius,
         100.0 * covered as f64 / cubes.max(1) as f64,
         t0.elapsed().as_secs_f64()
     );
+    println!(
+        "colour: the reconstructions keep {:.0}% of the input's chroma (mean |RGB − grey|)",
+        100.0 * chroma_rec / chroma_x.max(1e-12)
+    );
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::colour_visible;
+
+    /// A 5×5 CHW image: grey table (0.8) with one pixel of `rgb` at (row, col).
+    fn image_with(row: usize, col: usize, rgb: [f32; 3]) -> Vec<u8> {
+        let r = 5;
+        let mut img = vec![204u8; 3 * r * r];
+        for (ch, v) in rgb.iter().enumerate() {
+            img[(ch * r + row) * r + col] = (v * 255.0).round() as u8;
+        }
+        img
+    }
+
+    #[test]
+    fn a_cube_is_visible_where_its_hue_shows_even_shaded() {
+        let red = [0.6, 0.1, 0.0];
+        // Darker (shaded face), same hue: visible at the pixel and from a neighbour.
+        let img = image_with(2, 2, [0.3, 0.05, 0.0]);
+        assert!(colour_visible(&img, 5, 2.0, 2.0, red));
+        assert!(colour_visible(&img, 5, 1.2, 3.4, red));
+        // Two pixels away, another colour, or only grey: hidden.
+        assert!(!colour_visible(&img, 5, 0.0, 0.0, red));
+        assert!(!colour_visible(&img, 5, 2.0, 2.0, [0.0, 0.1, 0.8]));
+        assert!(!colour_visible(&image_with(2, 2, [0.4, 0.4, 0.4]), 5, 2.0, 2.0, red));
+        // Off the image: hidden, no panic.
+        assert!(!colour_visible(&img, 5, -3.0, 9.0, red));
+    }
 }

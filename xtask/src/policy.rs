@@ -686,6 +686,7 @@ mod tests {
         crate::dlp::train_dlp(crate::dlp::TrainDlpArgs {
             data: vec![data.clone()],
             preset: "cpu".into(),
+            config: None,
             epochs: 1,
             batch: Some(4),
             max_minutes: None,
