@@ -478,7 +478,7 @@ pub struct DlpEvalArgs {
     pub radius: f32,
 }
 
-/// Whether object `j`'s colour shows at pixel (row, col) of a u8 CHW image or one of its 8
+/// Whether a cube of palette `colour` shows at pixel (row, col) of a u8 CHW image or one of its 8
 /// neighbours: some pixel's RGB points the way of the palette colour (cosine > 0.95; shading
 /// scales brightness, not hue) and is not black. Table, floor and arm are grey, so an
 /// occluded cube fails.
