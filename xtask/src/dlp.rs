@@ -502,7 +502,7 @@ fn colour_visible(img: &[u8], r: usize, row: f32, col: f32, colour: [f32; 3]) ->
 /// Held-out PSNR and cube coverage: for every visible cube (its colour shows at its
 /// projected centre), is there a particle with transparency > 0.5 within `radius` pixels?
 /// Cubes whose centre projects into the image but is hidden (by the arm, mostly) are
-/// counted separately.
+/// counted separately. Object colours are the episode's `colors` (palette indices).
 pub fn dlp_eval(a: DlpEvalArgs) -> Result<()> {
     pin_threads();
     let dev = Device::Cpu;
@@ -515,22 +515,6 @@ pub fn dlp_eval(a: DlpEvalArgs) -> Result<()> {
     let r = cfg.image_size;
     let (mut se, mut covered, mut cubes, mut hidden) = (0f64, 0usize, 0usize, 0usize);
     let (mut chroma_x, mut chroma_rec) = (0f64, 0f64);
-    // Object j has palette colour j % num_colors (None in random-colour mode: all count).
-    let palettes: Vec<Option<usize>> = datasets
-        .iter()
-        .map(|ds| {
-            match serde_json::from_value::<ec_sim_push::PushEnvConfig>(ds.meta().env.clone()) {
-                Ok(c) => (!c.rand_color).then_some(c.num_colors),
-                Err(e) => {
-                    eprintln!(
-                        "{}: env is not a push env ({e}): every cube counts as visible",
-                        ds.dir().display()
-                    );
-                    None
-                }
-            }
-        })
-        .collect();
     let t0 = Instant::now();
     for start in (0..n).step_by(32) {
         let idx: Vec<usize> = (start..(start + 32).min(n)).collect();
@@ -552,18 +536,28 @@ pub fn dlp_eval(a: DlpEvalArgs) -> Result<()> {
             let rf = val.refs[i];
             let ds = &datasets[rf.dataset];
             let poses = ds.read_f32("object_poses", rf.episode, rf.step..rf.step + 1)?;
+            // Palette index of every object, as recorded by the collection.
+            let colors = ds.read_episode_f32("colors", rf.episode)?;
             let m = cfg.n_kp_enc;
             for (j, pose) in poses.chunks(7).enumerate() {
                 let p = glam::Vec3::new(pose[0], pose[1], pose[2]);
                 // Camera pixels have centres at +0.5; DLP pixel k is centre k.
                 let Some((col, row)) = cams[rf.view].project(p, r as u32) else { continue };
                 let (row, col) = (row - 0.5, col - 0.5);
-                if let Some(nc) = palettes[rf.dataset] {
-                    let colour = ec_sim_push::geometry::PALETTE[j % nc];
-                    if !colour_visible(val.pixels(i), r, row, col, colour) {
-                        hidden += 1;
-                        continue;
-                    }
+                let colour = colors
+                    .get(j)
+                    .and_then(|&c| ec_sim_push::geometry::PALETTE.get(c as usize))
+                    .copied()
+                    .with_context(|| {
+                        format!(
+                            "{}: episode {}: no palette colour for object {j} in 'colors' {colors:?}",
+                            ds.dir().display(),
+                            rf.episode
+                        )
+                    })?;
+                if !colour_visible(val.pixels(i), r, row, col, colour) {
+                    hidden += 1;
+                    continue;
                 }
                 cubes += 1;
                 let hit = (0..m).any(|k| {
