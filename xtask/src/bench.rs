@@ -430,6 +430,7 @@ fn synthetic_windows(horizon: usize) -> Result<ec_diffusion::windows::Windows> {
         entities: "particles".into(),
         goal: "goal_particles".into(),
         actions: "actions".into(),
+        topk: None,
     };
     let out = ec_diffusion::windows::Windows::load(&ds, &fields, horizon)?;
     let _ = std::fs::remove_dir_all(&dir);

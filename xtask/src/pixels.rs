@@ -174,6 +174,7 @@ pub fn dlp_training_inputs(ds: &Dataset, dlp: Option<&Path>) -> Result<(WindowFi
         entities: PARTICLES.into(),
         goal: GOAL_PARTICLES.into(),
         actions: "actions".into(),
+        topk: None,
     };
     Ok((fields, src))
 }
@@ -289,10 +290,11 @@ impl PixelObserver {
         Ok(self.model.forward(&x, ec_dlp::Phase::NORMAL, None)?.bg)
     }
 
-    /// Decodes raw particle states `[H, V·M·F]` over the backgrounds `[V, 3, R, R]` of the
-    /// frame they were planned from: u8 images `[H, V, 3, R, R]`.
-    pub fn decode_states(&self, states: &[f32], bg: &Tensor) -> Result<Vec<u8>> {
-        let [v, m, f] = self.src.particles;
+    /// Decodes raw particle states `[H, V·m·F]` (`m` particles per view: the DLP's M, or the
+    /// policy's top-K) over the backgrounds `[V, 3, R, R]` of the frame they were planned
+    /// from: u8 images `[H, V, 3, R, R]`.
+    pub fn decode_states(&self, states: &[f32], m: usize, bg: &Tensor) -> Result<Vec<u8>> {
+        let [v, _, f] = self.src.particles;
         let h = states.len() / (v * m * f);
         let p = Tensor::from_vec(states.to_vec(), (h * v, m, f), &self.dev)?;
         let bg = bg.unsqueeze(0)?.repeat((h, 1, 1, 1, 1))?.flatten_to(1)?; // [H·V, 3, R, R]
@@ -335,9 +337,12 @@ impl Planner {
     /// Samples plans exactly as `Policy::act` does for the same inputs and seed; returns the
     /// raw first actions `[B, A]` and the raw entity rows of every plan `[B, H, E]`.
     pub fn plan(&self, states: &[f32], goals: &[f32], seed: u64) -> Result<(Vec<f32>, Vec<f32>)> {
+        let (mut s, mut g) = match &self.spec.fields.topk {
+            Some(t) => (t.apply(states), t.apply(goals)),
+            None => (states.to_vec(), goals.to_vec()),
+        };
         let e = self.spec.diffusion.entity_dim;
-        let b = states.len() / e;
-        let (mut s, mut g) = (states.to_vec(), goals.to_vec());
+        let b = s.len() / e;
         self.spec.entity_norm.normalize(&mut s);
         self.spec.entity_norm.normalize(&mut g);
         let s = Tensor::from_vec(s, (b, e), &self.dev)?;

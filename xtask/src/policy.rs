@@ -68,6 +68,10 @@ pub struct TrainArgs {
     /// the policy (path and content hash) so evaluation uses the same model.
     #[arg(long)]
     pub dlp: Option<PathBuf>,
+    /// Keep only the K most opaque particles of each view (`--input dlp`; the original keeps
+    /// all M). Fewer tokens, a cheaper step; the policy applies the same selection when it acts.
+    #[arg(long)]
+    pub topk: Option<usize>,
     /// Training seed (initialisation and batches; the original's 42 by default).
     #[arg(long)]
     pub seed: Option<u64>,
@@ -99,9 +103,21 @@ pub fn train(a: TrainArgs) -> Result<()> {
         .with_context(|| format!("opening {}", a.data.display()))?;
     // Ground truth: one view of K entities × F features. Particles: V views of M × 10.
     let (fields, dlp_source) = match a.input {
-        Input::Gt => (WindowFields::ground_truth(), None),
+        Input::Gt => {
+            if a.topk.is_some() {
+                bail!("--topk selects DLP particles: it needs --input dlp");
+            }
+            (WindowFields::ground_truth(), None)
+        }
         Input::Dlp => {
-            let (f, s) = crate::pixels::dlp_training_inputs(&ds, a.dlp.as_deref())?;
+            let (mut f, s) = crate::pixels::dlp_training_inputs(&ds, a.dlp.as_deref())?;
+            if let Some(k) = a.topk {
+                let [v, m, pf] = s.particles;
+                f.topk = Some(
+                    ec_diffusion::select::TopK::new(v, m, pf, k)
+                        .map_err(|e| anyhow::anyhow!("--topk {k}: {e}"))?,
+                );
+            }
             (f, Some(s))
         }
     };
@@ -133,7 +149,7 @@ pub fn train(a: TrainArgs) -> Result<()> {
             };
             (1, k, f)
         }
-        Some(s) => (s.particles[0], s.particles[1], s.particles[2]),
+        Some(s) => (s.particles[0], a.topk.unwrap_or(s.particles[1]), s.particles[2]),
     };
     let ad = data.action_dim;
     let mut net_cfg = match a.preset {
@@ -363,11 +379,11 @@ pub fn eval_policy(a: &EvalArgs) -> Result<EvalReport> {
         }
         None => (k * f, format!("{} × {}: {k}×{f}", cfg.task.name(), cfg.num_objects)),
     };
-    if obs_dim != policy.spec.diffusion.entity_dim {
+    if obs_dim != policy.input_dim() {
         bail!(
             "the policy in {} expects {} entity values, {what} gives {obs_dim}",
             a.policy.display(),
-            policy.spec.diffusion.entity_dim
+            policy.input_dim()
         );
     }
     // GIFs of a ground-truth policy need a renderer of their own.
@@ -448,10 +464,11 @@ pub fn eval_policy(a: &EvalArgs) -> Result<EvalReport> {
             let actions = match (&planner, &pixels) {
                 (Some(pl), Some(p)) if ci == 0 && t == 0 => {
                     let (act, plan) = pl.plan(&states, &goals, seed)?;
-                    let e = p.entity_dim();
+                    let e = policy.spec.diffusion.entity_dim; // after any top-K selection
+                    let m = policy.spec.fields.topk.map_or(p.src.particles[1], |t| t.keep);
                     let bpv = px.len() / chunk.len(); // bytes of one env's views
                     let bg = p.backgrounds(&px[..bpv])?;
-                    let dec = p.decode_states(&plan[..h * e], &bg)?;
+                    let dec = p.decode_states(&plan[..h * e], m, &bg)?;
                     imagined = Some((dec, goal_px[..bpv].to_vec()));
                     // The strip must show the plan whose first action is executed.
                     let reference = policy.act(&states, &goals, seed)?;
@@ -568,6 +585,7 @@ mod tests {
             lr: None,
             idle_tail: None,
             dlp: None,
+            topk: None,
             seed: None,
             batch: None,
         }
@@ -732,6 +750,25 @@ mod tests {
         assert!(out.join(EVAL_JSON).exists() && out.join("episode0.gif").exists());
         assert_eq!(r.imagination.as_deref(), Some("imagination.png"));
         assert!(out.join("imagination.png").exists());
+        // Top-K: the policy models 5 particles per view and selects them itself when it acts.
+        let pol_k = tmp.path().join("policy-top5");
+        let mut args = train_args(&data, &pol_k, 2);
+        (args.input, args.preset, args.dlp) = (Input::Dlp, NetPreset::Tiny, Some(model.clone()));
+        args.topk = Some(5);
+        train(args).expect("train dlp top-5");
+        let spec = PolicySpec::load(&pol_k).expect("spec");
+        assert_eq!(spec.fields.topk.map(|t| (t.particles, t.keep)), Some((24, 5)));
+        assert_eq!((spec.net.entities_per_view, spec.diffusion.entity_dim), (5, 2 * 5 * 10));
+        let mut ev_k = eval_args_for(1);
+        (ev_k.policy, ev_k.episodes, ev_k.batch, ev_k.gifs, ev_k.ddim) = (pol_k, 2, 2, 1, Some(2));
+        ev_k.env.episode_len = Some(3);
+        ev_k.out = Some(tmp.path().join("eval-top5"));
+        let r = eval_policy(&ev_k).expect("eval top-5");
+        assert_eq!(r.imagination.as_deref(), Some("imagination.png"));
+        let mut args = train_args(&data, &tmp.path().join("p-top0"), 2);
+        (args.input, args.dlp, args.topk) = (Input::Dlp, Some(model.clone()), Some(0));
+        let e = train(args).err().map(|e| e.to_string()).unwrap_or_default();
+        assert!(e.contains("--topk 0"), "{e}");
         // Another DLP (same config, other weights) is refused.
         let (cfg2, _, _) = ec_dlp::train::load_model(&model, &Device::Cpu).expect("load");
         let (vm2, _m2) = ec_dlp::train::new_model(&cfg2, 7, &Device::Cpu).expect("model");

@@ -4,6 +4,7 @@
 //! - [`diffusion`]: conditioning by inpainting, the weighted L1 loss, DDPM and DDIM sampling.
 //! - [`normalizer`]: per-attribute limits normalisation to [−1, 1], saved with the policy.
 //! - [`windows`]: the original's training windows (goal as the last frame, padding).
+//! - [`select`]: optional top-K particle selection by transparency (fewer tokens).
 //!
 //! - [`train`]: Adam, gradient accumulation, EMA, checkpoints that resume exactly.
 //! - [`policy`]: the MPC policy, saved with its configs and normalisers.
@@ -12,6 +13,7 @@ pub mod diffusion;
 pub mod normalizer;
 pub mod policy;
 pub mod schedule;
+pub mod select;
 pub mod train;
 pub mod windows;
 

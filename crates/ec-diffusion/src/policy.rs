@@ -73,6 +73,16 @@ impl PolicySpec {
         }
         s.net.validate().map_err(|e| err(format!("net: {e}")))?;
         s.diffusion.validate().map_err(|e| err(format!("diffusion: {e}")))?;
+        if let Some(t) = &s.fields.topk {
+            t.validate().map_err(|e| err(format!("fields.topk: {e}")))?;
+            if t.output_dim() != s.diffusion.entity_dim {
+                return Err(err(format!(
+                    "fields.topk keeps {} values per observation, the diffusion models {}",
+                    t.output_dim(),
+                    s.diffusion.entity_dim
+                )));
+            }
+        }
         if s.net.transition_dim() != s.diffusion.transition_dim() {
             return Err(err(format!(
                 "net transition dim {} != diffusion transition dim {}",
@@ -130,10 +140,15 @@ impl Policy {
         Ok(Self { spec, net, diffusion, dev: dev.clone() })
     }
 
+    /// Entity values per observation the policy takes (before its top-K selection, if any).
+    pub fn input_dim(&self) -> usize {
+        self.spec.fields.topk.map_or(self.spec.diffusion.entity_dim, |t| t.input_dim())
+    }
+
     /// Actions for a batch of environments: `states` and `goals` are raw entities
-    /// `[B, P·F]`; returns raw actions `[B, A]`.
+    /// `[B, P·F]` (`P·F` = [`Policy::input_dim`]); returns raw actions `[B, A]`.
     pub fn act(&self, states: &[f32], goals: &[f32], seed: u64) -> Result<Vec<f32>> {
-        let e = self.spec.diffusion.entity_dim;
+        let e = self.input_dim();
         if states.len() != goals.len() || states.is_empty() || !states.len().is_multiple_of(e) {
             candle_core::bail!(
                 "policy.act: states ({}) and goals ({}) must be whole rows of {e} entity values",
@@ -142,7 +157,11 @@ impl Policy {
             );
         }
         let b = states.len() / e;
-        let (mut s, mut g) = (states.to_vec(), goals.to_vec());
+        let (mut s, mut g) = match &self.spec.fields.topk {
+            Some(t) => (t.apply(states), t.apply(goals)),
+            None => (states.to_vec(), goals.to_vec()),
+        };
+        let e = self.spec.diffusion.entity_dim;
         self.spec.entity_norm.normalize(&mut s);
         self.spec.entity_norm.normalize(&mut g);
         let s = Tensor::from_vec(s, (b, e), &self.dev)?;

@@ -29,12 +29,20 @@ pub struct WindowFields {
     pub goal: String,
     /// Per-step action field, item shape `[A]`.
     pub actions: String,
+    /// Keep only the K most opaque particles of each view (pixel policies; `None`: all).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub topk: Option<crate::select::TopK>,
 }
 
 impl WindowFields {
     /// Ground-truth entities of the push environments.
     pub fn ground_truth() -> Self {
-        Self { entities: "states".into(), goal: "goal_state".into(), actions: "actions".into() }
+        Self {
+            entities: "states".into(),
+            goal: "goal_state".into(),
+            actions: "actions".into(),
+            topk: None,
+        }
     }
 }
 
@@ -108,7 +116,19 @@ impl Windows {
             )));
         }
         let features = *ent.shape.last().unwrap_or(&1);
-        let entity_dim: usize = ent.shape.iter().product();
+        let mut entity_dim: usize = ent.shape.iter().product();
+        if let Some(t) = &fields.topk {
+            let shape = [t.views, t.particles, t.features];
+            if ent.shape != shape {
+                return Err(WindowError::Invalid(format!(
+                    "{}: field '{}' is {:?}, the top-k selection expects {shape:?}",
+                    ds.dir().display(),
+                    fields.entities,
+                    ent.shape
+                )));
+            }
+            t.validate().map_err(WindowError::Invalid)?;
+        }
         let action_dim = act.shape[0];
         let mut raw = Vec::with_capacity(ds.num_episodes());
         for ep in 0..ds.num_episodes() {
@@ -124,7 +144,13 @@ impl Windows {
             } else {
                 x[(len - 1) * entity_dim..].to_vec()
             };
-            raw.push((x, g, a));
+            match &fields.topk {
+                Some(t) => raw.push((t.apply(&x), t.apply(&g), a)),
+                None => raw.push((x, g, a)),
+            }
+        }
+        if let Some(t) = &fields.topk {
+            entity_dim = t.output_dim();
         }
         if raw.is_empty() {
             return Err(WindowError::Invalid(format!(

@@ -7,17 +7,18 @@
 use crate::model::Dlp;
 use candle_core::{Result, Tensor};
 
-/// Decodes particles `[B, M, 6 + n]` over `bg` `[B, 3, H, W]` into images `[B, 3, H, W]`
-/// (values in [0, 1] up to the compositing's rounding).
+/// Decodes particles `[B, m, 6 + n]` over `bg` `[B, 3, H, W]` into images `[B, 3, H, W]`
+/// (values in [0, 1] up to the compositing's rounding). `m` is the model's M, or fewer (a
+/// policy that keeps only its top-K particles).
 ///
 /// # Shapes
 /// `particles` `[B, M, 6 + n]`, `bg` `[B, 3, H, W]` → `[B, 3, H, W]`
 pub fn decode_particles(model: &Dlp, particles: &Tensor, bg: &Tensor) -> Result<Tensor> {
     let (b, m, d) = particles.dims3()?;
     let n = model.cfg.features_dim;
-    if d != 6 + n || m != model.cfg.n_kp_enc {
+    if d != 6 + n || m == 0 || m > model.cfg.n_kp_enc {
         candle_core::bail!(
-            "decode_particles: particles are [{b}, {m}, {d}], the model's are [B, {}, {}]",
+            "decode_particles: particles are [{b}, {m}, {d}], the model's are [B, ≤ {}, {}]",
             model.cfg.n_kp_enc,
             6 + n
         );
@@ -51,8 +52,11 @@ mod tests {
         assert_eq!(rec.dims(), &[2, 3, 64, 64]);
         let diff = (&rec - &o.rec)?.abs()?.max_all()?.to_scalar::<f32>()?;
         assert!(diff < 1e-5, "max |decode(encode(x)) − forward(x).rec| = {diff}");
-        // A wrong particle shape is refused.
+        // A subset of the particles decodes too (top-K policies); a wrong shape is refused.
+        assert_eq!(decode_particles(&model, &p.narrow(1, 0, 5)?, &o.bg)?.dims(), &[2, 3, 64, 64]);
         assert!(decode_particles(&model, &p.narrow(2, 0, 9)?, &o.bg).is_err());
+        let more = Tensor::cat(&[&p, &p.narrow(1, 0, 1)?], 1)?;
+        assert!(decode_particles(&model, &more, &o.bg).is_err());
         Ok(())
     }
 }
