@@ -109,6 +109,12 @@ struct Sizes {
     demos: usize,
     net: NetPreset,
     train_steps: usize,
+    /// Policy learning rate (`None`: the original's 8e-5) and `--idle-tail` (`None`: every
+    /// window). The CPU presets use 6e-4 and 3: on ground-truth PushCube (1 cube) that leaves
+    /// the loss plateau at ~11k steps instead of ~14k and reaches 1.00 / 0.98 success at 24k
+    /// steps (docs/ARCHITECTURE.md, "How fast the method learns").
+    train_lr: Option<f64>,
+    idle_tail: Option<usize>,
     eval_episodes: usize,
     eval_batch: usize,
     ddim: Option<usize>,
@@ -131,6 +137,8 @@ fn sizes(p: Preset) -> Sizes {
             demos: 6,
             net: NetPreset::Tiny,
             train_steps: 20,
+            train_lr: None,
+            idle_tail: None,
             eval_episodes: 4,
             eval_batch: 4,
             ddim: Some(2),
@@ -150,6 +158,8 @@ fn sizes(p: Preset) -> Sizes {
             demos: 150,
             net: NetPreset::Cpu,
             train_steps: 500,
+            train_lr: Some(6e-4),
+            idle_tail: Some(3),
             eval_episodes: 96,
             eval_batch: 16,
             ddim: Some(3),
@@ -169,6 +179,8 @@ fn sizes(p: Preset) -> Sizes {
             demos: 1000,
             net: NetPreset::Cpu,
             train_steps: 30_000,
+            train_lr: Some(6e-4),
+            idle_tail: Some(3),
             eval_episodes: 96,
             eval_batch: 16,
             ddim: None,
@@ -188,6 +200,8 @@ fn sizes(p: Preset) -> Sizes {
             demos: 2000,
             net: NetPreset::Paper,
             train_steps: 500_000,
+            train_lr: None,
+            idle_tail: None,
             eval_episodes: 96,
             eval_batch: 16,
             ddim: None,
@@ -345,7 +359,7 @@ fn build_plan(s: &Sizes) -> Vec<Stage> {
                     st.push(Stage {
                         kind: "policy",
                         label: format!("{}-{}-seed{seed}", method.key(), env_label(c)),
-                        config: json!({"data": hash_of(&st, data), "dlp": (method == Method::Dlp).then(|| dlp.map(|d| hash_of(&st, d))), "method": method, "net": format!("{:?}", s.net), "steps": s.train_steps, "seed": 42 + seed}),
+                        config: json!({"data": hash_of(&st, data), "dlp": (method == Method::Dlp).then(|| dlp.map(|d| hash_of(&st, d))), "method": method, "net": format!("{:?}", s.net), "steps": s.train_steps, "lr": s.train_lr, "idle_tail": s.idle_tail, "seed": 42 + seed}),
                         resumable: true,
                         est_secs: s.train_steps as f64 * tok * per_tok,
                         job: Job::Train {
@@ -539,6 +553,12 @@ fn run_job(st: &Stage, dir: &Path, dirs: &[PathBuf], s: &Sizes) -> Result<Value>
             ]);
             if let Some(d) = dlp {
                 argv.extend(strs(&["--dlp", &dirs[*d].join("last").display().to_string()]));
+            }
+            if let Some(lr) = s.train_lr {
+                argv.extend(strs(&["--lr", &lr.to_string()]));
+            }
+            if let Some(t) = s.idle_tail {
+                argv.extend(strs(&["--idle-tail", &t.to_string()]));
             }
             let t0 = Instant::now();
             crate::policy::train(verb_args::<TrainArgs>("train", &argv)?)?;
