@@ -337,10 +337,8 @@ impl Planner {
     /// Samples plans exactly as `Policy::act` does for the same inputs and seed; returns the
     /// raw first actions `[B, A]` and the raw entity rows of every plan `[B, H, E]`.
     pub fn plan(&self, states: &[f32], goals: &[f32], seed: u64) -> Result<(Vec<f32>, Vec<f32>)> {
-        let (mut s, mut g) = match &self.spec.fields.topk {
-            Some(t) => (t.apply(states), t.apply(goals)),
-            None => (states.to_vec(), goals.to_vec()),
-        };
+        let fields = &self.spec.fields;
+        let (mut s, mut g) = (fields.select(states.to_vec()), fields.select(goals.to_vec()));
         let e = self.spec.diffusion.entity_dim;
         let b = s.len() / e;
         self.spec.entity_norm.normalize(&mut s);

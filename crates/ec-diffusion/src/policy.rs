@@ -157,10 +157,8 @@ impl Policy {
             );
         }
         let b = states.len() / e;
-        let (mut s, mut g) = match &self.spec.fields.topk {
-            Some(t) => (t.apply(states), t.apply(goals)),
-            None => (states.to_vec(), goals.to_vec()),
-        };
+        let fields = &self.spec.fields;
+        let (mut s, mut g) = (fields.select(states.to_vec()), fields.select(goals.to_vec()));
         let e = self.spec.diffusion.entity_dim;
         self.spec.entity_norm.normalize(&mut s);
         self.spec.entity_norm.normalize(&mut g);

@@ -44,6 +44,15 @@ impl WindowFields {
             topk: None,
         }
     }
+
+    /// Rows of raw entities `[N, V·M·F]` as the model sees them: after the top-K selection
+    /// (`[N, V·K·F]`), or unchanged without one.
+    pub fn select(&self, rows: Vec<f32>) -> Vec<f32> {
+        match &self.topk {
+            Some(t) => t.apply(&rows),
+            None => rows,
+        }
+    }
 }
 
 /// Errors building windows; they name the dataset field.
@@ -144,10 +153,7 @@ impl Windows {
             } else {
                 x[(len - 1) * entity_dim..].to_vec()
             };
-            match &fields.topk {
-                Some(t) => raw.push((t.apply(&x), t.apply(&g), a)),
-                None => raw.push((x, g, a)),
-            }
+            raw.push((fields.select(x), fields.select(g), a));
         }
         if let Some(t) = &fields.topk {
             entity_dim = t.output_dim();
