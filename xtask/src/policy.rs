@@ -11,7 +11,7 @@ use ec_data::env::BatchEnv;
 use ec_data::metrics::{EpisodeMetrics, MetricsSummary};
 use ec_data::seeds::SeedDomain;
 use ec_diffusion::policy::{Policy, PolicySpec, PolicySpecParts, Sampler};
-use ec_diffusion::train::{TRAINER_STATE, TrainConfig, Trainer};
+use ec_diffusion::train::{LrDecay, TRAINER_STATE, TrainConfig, Trainer};
 use ec_diffusion::windows::{WindowFields, Windows};
 use ec_diffusion::{Diffusion, DiffusionConfig};
 use ec_transformer::{Denoiser, seeded_var_builder};
@@ -78,6 +78,14 @@ pub struct TrainArgs {
     /// Windows per micro-batch (the original's 32; two micro-batches per optimiser step).
     #[arg(long)]
     pub batch: Option<usize>,
+    /// Decay the learning rate (cosine) from this step to `--steps`, down to `--lr-final`
+    /// (the original keeps it constant). May be added when resuming a run that has not yet
+    /// passed this step.
+    #[arg(long)]
+    pub lr_decay_from: Option<usize>,
+    /// The learning rate at the end of the decay (default: a tenth of `--lr`).
+    #[arg(long, requires = "lr_decay_from")]
+    pub lr_final: Option<f64>,
 }
 
 /// `loss.png` from `log.jsonl`: the weighted loss and the first-action loss, log scale.
@@ -139,6 +147,16 @@ pub fn train(a: TrainArgs) -> Result<()> {
     if let Some(seed) = a.seed {
         train_cfg.seed = seed;
     }
+    if let Some(start) = a.lr_decay_from {
+        let final_lr = a.lr_final.unwrap_or(train_cfg.lr / 10.0);
+        if start >= a.steps {
+            bail!("--lr-decay-from {start} must be below --steps {}", a.steps);
+        }
+        if !(final_lr >= 0.0 && final_lr.is_finite()) {
+            bail!("--lr-final must be a number ≥ 0, got {final_lr}");
+        }
+        train_cfg.lr_decay = Some(LrDecay { start, end: a.steps, final_lr });
+    }
     let data = Windows::load_with_idle_tail(&ds, &fields, horizon, train_cfg.idle_tail)
         .with_context(|| format!("windows of {}", a.data.display()))?;
     let (views, k, f) = match &dlp_source {
@@ -185,15 +203,24 @@ pub fn train(a: TrainArgs) -> Result<()> {
         s.save(&a.out)?;
     }
     let mut trainer = if a.out.join(TRAINER_STATE).exists() {
-        let t = Trainer::load(&a.out, &varmap, &dev)?;
-        if t.cfg != train_cfg {
+        let mut t = Trainer::load(&a.out, &varmap, &dev)?;
+        if !t.cfg.resumable_as(&train_cfg, t.step) {
             bail!(
-                "{} holds a run trained with {:?}; resuming it with {:?} would mix two runs \
-                 (pass the same options, or another --out)",
+                "{} holds a run trained with {:?} to step {}; resuming it with {:?} would mix \
+                 two runs (pass the same options, a learning-rate decay that starts at or after \
+                 the checkpoint's step, or another --out)",
                 a.out.display(),
                 t.cfg,
+                t.step,
                 train_cfg
             );
+        }
+        if t.cfg.lr_decay != train_cfg.lr_decay {
+            println!(
+                "learning-rate decay {:?} -> {:?} (no step taken so far is affected)",
+                t.cfg.lr_decay, train_cfg.lr_decay
+            );
+            t.cfg = train_cfg.clone();
         }
         println!("resuming {} at step {}", a.out.display(), t.step);
         t
@@ -588,6 +615,8 @@ mod tests {
             topk: None,
             seed: None,
             batch: None,
+            lr_decay_from: None,
+            lr_final: None,
         }
     }
 

@@ -34,9 +34,48 @@ pub struct TrainConfig {
     /// original.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub idle_tail: Option<usize>,
+    /// An optional cosine decay of the learning rate at the end of the run; `None` keeps it
+    /// constant, as the original.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub lr_decay: Option<LrDecay>,
+}
+
+/// Cosine decay of the learning rate from `lr` at step `start` to `final_lr` at step `end`
+/// (constant before `start` and after `end`).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct LrDecay {
+    pub start: usize,
+    pub end: usize,
+    pub final_lr: f64,
 }
 
 impl TrainConfig {
+    /// The learning rate of optimiser step `step` (0-based: the step taken when
+    /// [`Trainer::step`] equals `step`).
+    pub fn lr_at(&self, step: usize) -> f64 {
+        let Some(d) = self.lr_decay else { return self.lr };
+        if step <= d.start {
+            return self.lr;
+        }
+        if step >= d.end {
+            return d.final_lr;
+        }
+        let x = (step - d.start) as f64 / (d.end - d.start) as f64;
+        d.final_lr + (self.lr - d.final_lr) * 0.5 * (1.0 + (std::f64::consts::PI * x).cos())
+    }
+
+    /// Whether a run trained with `self` up to `step` can continue under `other`: every
+    /// setting is the same, and the two learning-rate schedules agree on every step already
+    /// taken (a decay added or changed later starts at or after `step`), so the resumed run
+    /// is the run `other` would have made uninterrupted.
+    pub fn resumable_as(&self, other: &TrainConfig, step: usize) -> bool {
+        let same_but_decay = TrainConfig { lr_decay: other.lr_decay, ..self.clone() } == *other;
+        let untouched = |d: Option<LrDecay>| d.is_none_or(|d| d.start >= step);
+        same_but_decay
+            && (self.lr_decay == other.lr_decay
+                || (untouched(self.lr_decay) && untouched(other.lr_decay)))
+    }
+
     /// The original's settings.
     pub fn paper() -> Self {
         Self {
@@ -48,6 +87,7 @@ impl TrainConfig {
             ema_start: 2000,
             seed: 42,
             idle_tail: None,
+            lr_decay: None,
         }
     }
 }
@@ -89,6 +129,11 @@ fn sorted_vars(varmap: &VarMap) -> (Vec<String>, Vec<Var>) {
 impl Trainer {
     /// A trainer for the parameters in `varmap`.
     pub fn new(cfg: TrainConfig, varmap: &VarMap) -> Result<Self> {
+        if let Some(d) = cfg.lr_decay
+            && !(d.end > d.start && d.final_lr >= 0.0 && d.final_lr.is_finite())
+        {
+            candle_core::bail!("lr decay needs end > start and a finite final lr ≥ 0, got {d:?}");
+        }
         if cfg.batch == 0
             || cfg.accumulate == 0
             || cfg.ema_every == 0
@@ -163,7 +208,7 @@ impl Trainer {
         self.adam.t += 1;
         // PyTorch's Adam (betas 0.9 / 0.999, eps 1e-8, no weight decay).
         let s = ec_kernels::AdamStep {
-            lr: self.cfg.lr,
+            lr: self.cfg.lr_at(self.step),
             beta1: 0.9,
             beta2: 0.999,
             eps: 1e-8,
@@ -363,6 +408,7 @@ mod tests {
             ema_start: 4,
             seed: 5,
             idle_tail: None,
+            lr_decay: None,
         }
     }
 
@@ -466,6 +512,74 @@ mod tests {
                 .expect("s");
             assert_eq!(d, 0.0, "EMA {k} differs");
         }
+    }
+
+    #[test]
+    fn the_cosine_decay_runs_from_lr_to_the_final_lr() {
+        let d = LrDecay { start: 100, end: 200, final_lr: 1e-4 };
+        let c = TrainConfig { lr: 1e-3, lr_decay: Some(d), ..small_cfg() };
+        assert_eq!(c.lr_at(0), 1e-3);
+        assert_eq!(c.lr_at(100), 1e-3);
+        assert!((c.lr_at(150) - 5.5e-4).abs() < 1e-12, "midpoint {}", c.lr_at(150));
+        assert!(c.lr_at(120) > c.lr_at(121), "decreasing");
+        assert_eq!(c.lr_at(200), 1e-4);
+        assert_eq!(c.lr_at(10_000), 1e-4);
+        assert_eq!(small_cfg().lr_at(10_000), small_cfg().lr, "no decay: constant");
+        let bad = TrainConfig { lr_decay: Some(LrDecay { start: 5, end: 5, final_lr: 0.0 }), ..c };
+        let err = Trainer::new(bad, &VarMap::new()).err().expect("an empty decay is refused");
+        assert!(err.to_string().contains("end > start"), "{err}");
+    }
+
+    #[test]
+    fn a_decay_may_be_added_on_resume_only_where_no_step_was_taken() {
+        let plain = small_cfg();
+        let at = |start| TrainConfig {
+            lr_decay: Some(LrDecay { start, end: start + 10, final_lr: 0.0 }),
+            ..small_cfg()
+        };
+        assert!(plain.resumable_as(&plain, 50));
+        assert!(plain.resumable_as(&at(50), 50), "a decay from the resume step");
+        assert!(!plain.resumable_as(&at(40), 50), "a decay that rewrites taken steps");
+        assert!(at(60).resumable_as(&at(70), 50), "a future decay moved later");
+        assert!(!at(40).resumable_as(&at(60), 50), "a decay already under way");
+        assert!(at(40).resumable_as(&at(40), 50));
+        let other_lr = TrainConfig { lr: 2e-3, ..at(50) };
+        assert!(!plain.resumable_as(&other_lr, 50), "another base lr");
+    }
+
+    #[test]
+    fn a_decay_added_on_resume_trains_as_if_it_had_been_set_from_the_start() {
+        let s = setup();
+        let dev = Device::Cpu;
+        let decayed = TrainConfig {
+            lr_decay: Some(LrDecay { start: 4, end: 8, final_lr: 1e-5 }),
+            ..small_cfg()
+        };
+        let run = |cfg: TrainConfig, steps: usize| {
+            let (vm, net) = model(&s.net_cfg, 3);
+            let mut t = Trainer::new(cfg, &vm).expect("trainer");
+            (0..steps)
+                .map(|_| t.train_step(&s.diffusion, &net, &s.data, &dev).expect("step").loss)
+                .collect::<Vec<f32>>()
+        };
+        let full = run(decayed.clone(), 10);
+        assert_ne!(full, run(small_cfg(), 10), "the decay changes the run");
+        // Four constant-lr steps, then resumed with the decay.
+        let tmp = tempfile::tempdir().expect("tmp");
+        let (vm1, net1) = model(&s.net_cfg, 3);
+        let mut t1 = Trainer::new(small_cfg(), &vm1).expect("trainer");
+        let mut resumed: Vec<f32> = (0..4)
+            .map(|_| t1.train_step(&s.diffusion, &net1, &s.data, &dev).expect("step").loss)
+            .collect();
+        t1.save(tmp.path()).expect("save");
+        let (vm2, net2) = model(&s.net_cfg, 99);
+        let mut t2 = Trainer::load(tmp.path(), &vm2, &dev).expect("load");
+        assert!(t2.cfg.resumable_as(&decayed, t2.step));
+        t2.cfg = decayed;
+        resumed.extend(
+            (0..6).map(|_| t2.train_step(&s.diffusion, &net2, &s.data, &dev).expect("step").loss),
+        );
+        assert_eq!(full, resumed);
     }
 
     #[test]
