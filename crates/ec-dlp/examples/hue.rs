@@ -2,12 +2,14 @@
 //! glimpses' colour the decoded glimpses carry.
 //!
 //! - `hue ckpt DIR... [--data DATASET]`: for each trained model, on 16 held-out images.
-//! - `hue synth STEPS LR warm|normal`: trains the cpu preset from scratch on 256 synthetic
-//!   images (four saturated 5-pixel squares on light grey) in the warm-up (glimpse
-//!   reconstruction) or the normal phase, printing the measure every 100 steps.
+//! - `hue synth STEPS LR warm|normal [ADAM_EPS]`: trains the cpu preset from scratch on 256
+//!   synthetic images (four saturated 5-pixel squares on light grey) in the warm-up (glimpse
+//!   reconstruction) or the normal phase, printing the measures every 100 steps.
 //!
-//! The measure, per glimpse: the mean chroma vector `c = mean_pixels(rgb − mean_rgb)`, and
-//! `explained = 1 − Σ|c_glimpse − c_decoded|² / Σ|c_glimpse|²` (0: grey decodes, 1: exact).
+//! The measures, with chroma `c = rgb − mean_rgb` per pixel: the glimpse-mean share
+//! `1 − Σ|c̄_glimpse − c̄_decoded|² / Σ|c̄_glimpse|²` over the glimpses' mean chroma vectors, and
+//! the per-pixel share, the same over every pixel's chroma (0: grey decodes, 1: exact). The
+//! first can be moved by a faint tint of a whole glimpse; the second cannot.
 use candle_core::{Device, Tensor};
 use ec_data::dataset::Dataset;
 use ec_dlp::data::{ImageRef, ImageSet};
@@ -18,15 +20,19 @@ use std::path::Path;
 
 type Res<T> = Result<T, Box<dyn std::error::Error>>;
 
-fn explained(model: &Dlp, x: &Tensor, phase: Phase) -> Res<(f32, f64)> {
+/// The glimpse-mean share, the per-pixel share and the PSNR of the reconstruction.
+fn explained(model: &Dlp, x: &Tensor, phase: Phase) -> Res<(f32, f32, f64)> {
     let o = model.forward(x, phase, None)?;
-    let cv = |t: &Tensor| -> candle_core::Result<Tensor> {
-        t.broadcast_sub(&t.mean_keepdim(2)?)?.flatten_from(3)?.mean(3)
+    // Chroma: RGB minus its mean over the channels (dim 2 of [B, M, 3, S, S]).
+    let chroma = |t: &Tensor| t.broadcast_sub(&t.mean_keepdim(2)?);
+    let share = |g: &Tensor, d: &Tensor| -> candle_core::Result<f32> {
+        let err = (g - d)?.sqr()?.sum_all()?.to_scalar::<f32>()?;
+        Ok(1.0 - err / g.sqr()?.sum_all()?.to_scalar::<f32>()?)
     };
-    let (cg, cd) = (cv(&o.glimpses)?, cv(&o.dec_rgb)?);
-    let err = (&cg - &cd)?.sqr()?.sum_all()?.to_scalar::<f32>()?;
-    let var = cg.sqr()?.sum_all()?.to_scalar::<f32>()?;
-    Ok((1.0 - err / var, ec_dlp::loss::psnr(x, &o.rec)?))
+    let (pg, pd) = (chroma(&o.glimpses)?, chroma(&o.dec_rgb)?);
+    let mean = |t: &Tensor| t.flatten_from(3)?.mean(3);
+    let glimpse_mean = share(&mean(&pg)?, &mean(&pd)?)?;
+    Ok((glimpse_mean, share(&pg, &pd)?, ec_dlp::loss::psnr(x, &o.rec)?))
 }
 
 fn squares(n: usize, r: usize) -> Res<ImageSet> {
@@ -51,10 +57,13 @@ fn squares(n: usize, r: usize) -> Res<ImageSet> {
     Ok(ImageSet::from_pixels(r, pixels, refs)?)
 }
 
-fn synth(steps: usize, lr: f64, warm: bool) -> Res<()> {
+fn synth(steps: usize, lr: f64, warm: bool, eps: Option<f64>) -> Res<()> {
     let dev = Device::Cpu;
     let mut cfg = ec_dlp::Config::cpu();
     cfg.lr = lr;
+    if let Some(eps) = eps {
+        cfg.adam_eps = eps;
+    }
     cfg.lr_gamma = 1.0;
     let phase_steps = if warm { 1_000_000 } else { 0 };
     (cfg.warmup_steps, cfg.noisy_steps) = (Some(phase_steps), Some(phase_steps));
@@ -69,9 +78,10 @@ fn synth(steps: usize, lr: f64, warm: bool) -> Res<()> {
         let x = set.batch(&t.next_batch(set.len()), &dev)?;
         let log = t.train_step(&model, &x)?;
         if s % 100 == 0 {
-            let (e, psnr) = explained(&model, &probe, t.phase())?;
+            let (e, ep, psnr) = explained(&model, &probe, t.phase())?;
             println!(
-                "step {s}: rec {:.2}, glimpse chroma explained {e:.3}, PSNR {psnr:.2}",
+                "step {s}: rec {:.2}, glimpse chroma explained {e:.3}, per-pixel {ep:.3}, \
+                 PSNR {psnr:.2}",
                 log.loss.rec
             );
         }
@@ -82,9 +92,12 @@ fn synth(steps: usize, lr: f64, warm: bool) -> Res<()> {
 fn main() -> Res<()> {
     let args: Vec<String> = std::env::args().skip(1).collect();
     match args.first().map(String::as_str) {
-        Some("synth") if args.len() == 4 => {
-            synth(args[1].parse()?, args[2].parse()?, args[3] == "warm")
-        }
+        Some("synth") if args.len() == 4 || args.len() == 5 => synth(
+            args[1].parse()?,
+            args[2].parse()?,
+            args[3] == "warm",
+            args.get(4).map(|e| e.parse()).transpose()?,
+        ),
         Some("ckpt") if args.len() >= 2 => {
             let (dirs, data) = match args.iter().position(|a| a == "--data") {
                 Some(i) => (&args[1..i], args.get(i + 1).cloned().ok_or("--data needs a path")?),
@@ -96,13 +109,17 @@ fn main() -> Res<()> {
                 let (cfg, _vm, model) = ec_dlp::train::load_model(Path::new(d), &dev)?;
                 let sp = ec_dlp::data::load_splits(&[&ds], cfg.image_size, 0)?;
                 let x = sp.val.batch(&(0..16).collect::<Vec<_>>(), &dev)?;
-                let (e, psnr) = explained(&model, &x, Phase::NORMAL)?;
+                let (e, ep, psnr) = explained(&model, &x, Phase::NORMAL)?;
                 println!(
-                    "{d}: glimpse chroma explained {e:.3}, PSNR {psnr:.2} (16 held-out images of {data})"
+                    "{d}: glimpse chroma explained {e:.3}, per-pixel {ep:.3}, PSNR {psnr:.2} \
+                     (16 held-out images of {data})"
                 );
             }
             Ok(())
         }
-        _ => Err("usage: hue synth STEPS LR warm|normal | hue ckpt DIR... [--data DATASET]".into()),
+        _ => Err(
+            "usage: hue synth STEPS LR warm|normal [ADAM_EPS] | hue ckpt DIR... [--data DATASET]"
+                .into(),
+        ),
     }
 }
