@@ -344,6 +344,9 @@ pub struct EvalReport {
     pub format: String,
     pub version: u32,
     pub policy: String,
+    /// The trainer step of the evaluated weights (read from the same file as the weights).
+    #[serde(default)]
+    pub policy_step: Option<usize>,
     /// `gt` (ground-truth entities) or `dlp` (particles of rendered images).
     pub input: String,
     pub dlp: Option<crate::pixels::DlpSource>,
@@ -550,6 +553,7 @@ pub fn eval_policy(a: &EvalArgs) -> Result<EvalReport> {
         format: "ec-eval".into(),
         version: 1,
         policy: a.policy.display().to_string(),
+        policy_step: policy.step,
         input: if src.is_some() { "dlp" } else { "gt" }.into(),
         dlp: src,
         env: cfg.task.name().into(),
@@ -575,8 +579,9 @@ pub fn eval(a: EvalArgs) -> Result<()> {
     if a.json {
         println!("{}", serde_json::to_string_pretty(&r)?);
     } else {
+        let step = r.policy_step.map(|s| format!(", step {s}")).unwrap_or_default();
         println!(
-            "policy {} ({} input) on {} × {} ({} episodes, seed {}, {:.1} s):",
+            "policy {} ({} input{step}) on {} × {} ({} episodes, seed {}, {:.1} s):",
             r.policy, r.input, r.env, r.objects, r.episodes, r.seed, r.seconds
         );
         print!("{}", r.summary.to_table());
@@ -674,6 +679,7 @@ mod tests {
         };
         let r = eval_policy(&args).expect("eval");
         assert_eq!((r.input.as_str(), r.per_episode.len()), ("gt", 2));
+        assert_eq!(r.policy_step, Some(4), "the report names the evaluated checkpoint");
         assert!(tmp.path().join("eval").join(EVAL_JSON).exists());
         assert_eq!(r.gifs, ["episode0.gif"]);
         assert!(tmp.path().join("eval/episode0.gif").exists());

@@ -113,6 +113,8 @@ pub struct PolicySpecParts {
 /// A loaded policy.
 pub struct Policy {
     pub spec: PolicySpec,
+    /// The trainer step of the weights (`None` for checkpoints that predate the step tensor).
+    pub step: Option<usize>,
     net: ec_transformer::Denoiser,
     diffusion: Diffusion,
     dev: Device,
@@ -124,6 +126,9 @@ impl Policy {
         let spec = PolicySpec::load(dir)?;
         let tp = dir.join(TRAINER_TENSORS);
         let all = candle_core::safetensors::load(&tp, dev)
+            .map_err(|e| candle_core::Error::msg(format!("{}: {e}", tp.display())))?;
+        let step = crate::train::step_of(&all)
+            .transpose()
             .map_err(|e| candle_core::Error::msg(format!("{}: {e}", tp.display())))?;
         let ema: HashMap<String, Tensor> = all
             .into_iter()
@@ -137,7 +142,7 @@ impl Policy {
             .map_err(|e| candle_core::Error::msg(format!("{}: {e}", tp.display())))?;
         net.freeze_weights()?; // a loaded policy's weights never change
         let diffusion = Diffusion::new(spec.diffusion.clone(), dev)?;
-        Ok(Self { spec, net, diffusion, dev: dev.clone() })
+        Ok(Self { spec, step, net, diffusion, dev: dev.clone() })
     }
 
     /// Entity values per observation the policy takes (before its top-K selection, if any).

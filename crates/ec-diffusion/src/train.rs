@@ -266,6 +266,10 @@ impl Trainer {
             map.insert(format!("adam_m.{name}"), self.adam.m[k].clone());
             map.insert(format!("adam_v.{name}"), self.adam.v[k].clone());
         }
+        // The step travels with the weights too: an evaluation that reads only this file knows
+        // which checkpoint it evaluated, and a load can tell a torn checkpoint (a crash between
+        // the two renames) from a whole one.
+        map.insert(STEP_TENSOR.into(), Tensor::new(&[self.step as i64], &Device::Cpu)?);
         let path = dir.join(TRAINER_TENSORS);
         let tmp = temp_path(&path);
         candle_core::safetensors::save(&map, &tmp)?;
@@ -304,6 +308,20 @@ impl Trainer {
         let tp = dir.join(TRAINER_TENSORS);
         let tensors = candle_core::safetensors::load(&tp, dev)
             .map_err(|e| candle_core::Error::msg(format!("{}: {e}", tp.display())))?;
+        if let Some(step) = step_of(&tensors) {
+            let step =
+                step.map_err(|e| candle_core::Error::msg(format!("{}: {e}", tp.display())))?;
+            if step != state.step {
+                candle_core::bail!(
+                    "{} holds the weights of step {step} but {} the state of step {}: the \
+                     checkpoint was torn by a crash between its two writes (resume from a copy, \
+                     or start another --out)",
+                    tp.display(),
+                    sp.display(),
+                    state.step
+                );
+            }
+        }
         let mut t = Self::new(state.train.clone(), varmap)?;
         let get = |key: String| {
             tensors.get(&key).cloned().ok_or_else(|| {
@@ -346,8 +364,25 @@ impl Trainer {
     }
 }
 
+/// The optimiser step of a checkpoint's weights, from its `step` tensor (`None` for
+/// checkpoints written before it existed).
+pub fn step_of(tensors: &HashMap<String, Tensor>) -> Option<std::result::Result<usize, String>> {
+    let t = tensors.get(STEP_TENSOR)?;
+    Some(
+        t.flatten_all()
+            .and_then(|t| t.to_vec1::<i64>())
+            .map_err(|e| format!("tensor '{STEP_TENSOR}': {e}"))
+            .and_then(|v| match v[..] {
+                [s] if s >= 0 => Ok(s as usize),
+                _ => Err(format!("tensor '{STEP_TENSOR}' must be one step ≥ 0, got {v:?}")),
+            }),
+    )
+}
+
 /// File names of a trainer checkpoint.
 pub const TRAINER_TENSORS: &str = "trainer.safetensors";
+/// The tensor of `trainer.safetensors` that holds the step (one i64).
+pub const STEP_TENSOR: &str = "step";
 pub const TRAINER_STATE: &str = "trainer.json";
 const TRAINER_FORMAT: &str = "ec-diffusion-trainer";
 
@@ -580,6 +615,31 @@ mod tests {
             (0..6).map(|_| t2.train_step(&s.diffusion, &net2, &s.data, &dev).expect("step").loss),
         );
         assert_eq!(full, resumed);
+    }
+
+    #[test]
+    fn a_torn_checkpoint_is_refused_and_the_step_travels_with_the_weights() {
+        let s = setup();
+        let dev = Device::Cpu;
+        let (vm, net) = model(&s.net_cfg, 3);
+        let mut t = Trainer::new(small_cfg(), &vm).expect("trainer");
+        let (old, new) = (tempfile::tempdir().expect("tmp"), tempfile::tempdir().expect("tmp"));
+        t.train_step(&s.diffusion, &net, &s.data, &dev).expect("step");
+        t.save(old.path()).expect("save");
+        t.train_step(&s.diffusion, &net, &s.data, &dev).expect("step");
+        t.save(new.path()).expect("save");
+        let tensors =
+            candle_core::safetensors::load(new.path().join(TRAINER_TENSORS), &dev).expect("load");
+        assert_eq!(step_of(&tensors), Some(Ok(2)));
+        // The weights of step 2 beside the state of step 1: a crash between the two renames.
+        std::fs::copy(new.path().join(TRAINER_TENSORS), old.path().join(TRAINER_TENSORS))
+            .expect("copy");
+        let err = Trainer::load(old.path(), &model(&s.net_cfg, 3).0, &dev)
+            .err()
+            .expect("a torn checkpoint is refused");
+        assert!(err.to_string().contains("torn"), "{err}");
+        assert!(err.to_string().contains("step 2"), "{err}");
+        Trainer::load(new.path(), &model(&s.net_cfg, 3).0, &dev).expect("a whole one loads");
     }
 
     #[test]
