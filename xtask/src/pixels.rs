@@ -19,7 +19,6 @@ use ec_dlp::train::{MODEL_META, MODEL_TENSORS, load_model};
 use ec_render::io::{draw_label, grid, planar_to_image, upscale};
 use image::RgbImage;
 use serde::{Deserialize, Serialize};
-use std::collections::HashMap;
 use std::path::{Path, PathBuf};
 use xxhash_rust::xxh3::Xxh3Default;
 
@@ -321,12 +320,7 @@ impl Planner {
     pub fn load(dir: &Path, spec: &PolicySpec) -> Result<Self> {
         let dev = Device::Cpu;
         let tp = dir.join(TRAINER_TENSORS);
-        let all = candle_core::safetensors::load(&tp, &dev)
-            .with_context(|| format!("loading {}", tp.display()))?;
-        let ema: HashMap<String, Tensor> = all
-            .into_iter()
-            .filter_map(|(k, v)| k.strip_prefix("ema.").map(|n| (n.to_string(), v)))
-            .collect();
+        let (ema, _) = ec_diffusion::policy::load_ema(dir, &dev)?;
         let vb = candle_nn::VarBuilder::from_tensors(ema, candle_core::DType::F32, &dev);
         let net = ec_transformer::Denoiser::new(&spec.net, vb)
             .with_context(|| format!("{}: EMA weights", tp.display()))?;

@@ -120,23 +120,31 @@ pub struct Policy {
     dev: Device,
 }
 
+/// The EMA weights of the trainer checkpoint in `dir` by parameter name, and their step (`None`
+/// for checkpoints that predate the step tensor). Errors name the file.
+pub fn load_ema(dir: &Path, dev: &Device) -> Result<(HashMap<String, Tensor>, Option<usize>)> {
+    let tp = dir.join(TRAINER_TENSORS);
+    let all = candle_core::safetensors::load(&tp, dev)
+        .map_err(|e| candle_core::Error::msg(format!("{}: {e}", tp.display())))?;
+    let step = crate::train::step_of(&all)
+        .transpose()
+        .map_err(|e| candle_core::Error::msg(format!("{}: {e}", tp.display())))?;
+    let ema: HashMap<String, Tensor> = all
+        .into_iter()
+        .filter_map(|(k, v)| k.strip_prefix("ema.").map(|n| (n.to_string(), v)))
+        .collect();
+    if ema.is_empty() {
+        candle_core::bail!("{}: no 'ema.*' tensors", tp.display());
+    }
+    Ok((ema, step))
+}
+
 impl Policy {
     /// Loads `policy.json` and the EMA weights of the trainer checkpoint in `dir`.
     pub fn load(dir: &Path, dev: &Device) -> Result<Self> {
         let spec = PolicySpec::load(dir)?;
         let tp = dir.join(TRAINER_TENSORS);
-        let all = candle_core::safetensors::load(&tp, dev)
-            .map_err(|e| candle_core::Error::msg(format!("{}: {e}", tp.display())))?;
-        let step = crate::train::step_of(&all)
-            .transpose()
-            .map_err(|e| candle_core::Error::msg(format!("{}: {e}", tp.display())))?;
-        let ema: HashMap<String, Tensor> = all
-            .into_iter()
-            .filter_map(|(k, v)| k.strip_prefix("ema.").map(|n| (n.to_string(), v)))
-            .collect();
-        if ema.is_empty() {
-            candle_core::bail!("{}: no 'ema.*' tensors", tp.display());
-        }
+        let (ema, step) = load_ema(dir, dev)?;
         let vb = VarBuilder::from_tensors(ema, DType::F32, dev);
         let mut net = ec_transformer::Denoiser::new(&spec.net, vb)
             .map_err(|e| candle_core::Error::msg(format!("{}: {e}", tp.display())))?;

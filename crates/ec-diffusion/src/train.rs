@@ -426,6 +426,17 @@ mod tests {
         Setup { _tmp: tmp, data, diffusion, net_cfg }
     }
 
+    impl Setup {
+        /// The losses of `n` more training steps of `t` on `net`.
+        fn losses(&self, t: &mut Trainer, net: &dyn DenoiseNet, n: usize) -> Vec<f32> {
+            (0..n)
+                .map(|_| {
+                    t.train_step(&self.diffusion, net, &self.data, &Device::Cpu).expect("step").loss
+                })
+                .collect()
+        }
+    }
+
     fn model(cfg: &Config, seed: u64) -> (VarMap, Denoiser) {
         let vm = VarMap::new();
         let net = Denoiser::new(cfg, seeded_var_builder(&vm, seed, DType::F32, &Device::Cpu))
@@ -452,17 +463,11 @@ mod tests {
         let s = setup();
         let (vm, net) = model(&s.net_cfg, 1);
         let mut t = Trainer::new(small_cfg(), &vm).expect("trainer");
-        let first: f32 = (0..5)
-            .map(|_| t.train_step(&s.diffusion, &net, &s.data, &Device::Cpu).expect("step").loss)
-            .sum::<f32>()
-            / 5.0;
+        let first: f32 = s.losses(&mut t, &net, 5).iter().sum::<f32>() / 5.0;
         for _ in 0..300 {
             t.train_step(&s.diffusion, &net, &s.data, &Device::Cpu).expect("step");
         }
-        let last: f32 = (0..5)
-            .map(|_| t.train_step(&s.diffusion, &net, &s.data, &Device::Cpu).expect("step").loss)
-            .sum::<f32>()
-            / 5.0;
+        let last: f32 = s.losses(&mut t, &net, 5).iter().sum::<f32>() / 5.0;
         assert!(last < first * 0.8, "loss {first} -> {last}");
     }
 
@@ -477,11 +482,7 @@ mod tests {
             let vb = seeded_var_builder(&vm, 5, DType::F32, &Device::Cpu);
             let net = Denoiser::with_kernels(&s.net_cfg, kernels, vb).expect("net");
             let mut t = Trainer::new(small_cfg(), &vm).expect("trainer");
-            (0..12)
-                .map(|_| {
-                    t.train_step(&s.diffusion, &net, &s.data, &Device::Cpu).expect("step").loss
-                })
-                .collect()
+            s.losses(&mut t, &net, 12)
         };
         let fused = run(ec_transformer::Kernels::Fused);
         let reference = run(ec_transformer::Kernels::Reference);
@@ -515,24 +516,18 @@ mod tests {
         // Uninterrupted: 8 steps.
         let (vm, net) = model(&s.net_cfg, 3);
         let mut t = Trainer::new(small_cfg(), &vm).expect("trainer");
-        let full: Vec<f32> = (0..8)
-            .map(|_| t.train_step(&s.diffusion, &net, &s.data, &dev).expect("step").loss)
-            .collect();
+        let full = s.losses(&mut t, &net, 8);
         // Interrupted after 5 steps, restored into a freshly initialised model (other seed).
         let tmp = tempfile::tempdir().expect("tmp");
         let (vm1, net1) = model(&s.net_cfg, 3);
         let mut t1 = Trainer::new(small_cfg(), &vm1).expect("trainer");
-        let mut resumed: Vec<f32> = (0..5)
-            .map(|_| t1.train_step(&s.diffusion, &net1, &s.data, &dev).expect("step").loss)
-            .collect();
+        let mut resumed = s.losses(&mut t1, &net1, 5);
         t1.save(tmp.path()).expect("save");
         drop((t1, net1, vm1));
         let (vm2, net2) = model(&s.net_cfg, 99);
         let mut t2 = Trainer::load(tmp.path(), &vm2, &dev).expect("load");
         assert_eq!(t2.step, 5);
-        resumed.extend(
-            (0..3).map(|_| t2.train_step(&s.diffusion, &net2, &s.data, &dev).expect("step").loss),
-        );
+        resumed.extend(s.losses(&mut t2, &net2, 3));
         assert_eq!(full, resumed);
         let a = t.ema_tensors();
         let b = t2.ema_tensors();
@@ -593,9 +588,7 @@ mod tests {
         let run = |cfg: TrainConfig, steps: usize| {
             let (vm, net) = model(&s.net_cfg, 3);
             let mut t = Trainer::new(cfg, &vm).expect("trainer");
-            (0..steps)
-                .map(|_| t.train_step(&s.diffusion, &net, &s.data, &dev).expect("step").loss)
-                .collect::<Vec<f32>>()
+            s.losses(&mut t, &net, steps)
         };
         let full = run(decayed.clone(), 10);
         assert_ne!(full, run(small_cfg(), 10), "the decay changes the run");
@@ -603,17 +596,13 @@ mod tests {
         let tmp = tempfile::tempdir().expect("tmp");
         let (vm1, net1) = model(&s.net_cfg, 3);
         let mut t1 = Trainer::new(small_cfg(), &vm1).expect("trainer");
-        let mut resumed: Vec<f32> = (0..4)
-            .map(|_| t1.train_step(&s.diffusion, &net1, &s.data, &dev).expect("step").loss)
-            .collect();
+        let mut resumed = s.losses(&mut t1, &net1, 4);
         t1.save(tmp.path()).expect("save");
         let (vm2, net2) = model(&s.net_cfg, 99);
         let mut t2 = Trainer::load(tmp.path(), &vm2, &dev).expect("load");
         assert!(t2.cfg.resumable_as(&decayed, t2.step));
         t2.cfg = decayed;
-        resumed.extend(
-            (0..6).map(|_| t2.train_step(&s.diffusion, &net2, &s.data, &dev).expect("step").loss),
-        );
+        resumed.extend(s.losses(&mut t2, &net2, 6));
         assert_eq!(full, resumed);
     }
 
