@@ -57,6 +57,13 @@ pub struct TrainDlpArgs {
     /// warm-up; instead of the preset's two epochs). Needs --warmup-steps.
     #[arg(long, requires = "warmup_steps")]
     pub noisy_steps: Option<usize>,
+    /// Adam learning rate of the glimpse autoencoder alone (features encoder and particle
+    /// decoder; the rest keeps the preset's lr). Not in the original: see ARCHITECTURE, DLP.
+    #[arg(long)]
+    pub glimpse_lr: Option<f64>,
+    /// Adam eps of the glimpse autoencoder alone (the rest keeps the preset's eps).
+    #[arg(long)]
+    pub glimpse_adam_eps: Option<f64>,
     /// Stop (with a checkpoint) after this many minutes of training; resume later.
     #[arg(long)]
     pub max_minutes: Option<f64>,
@@ -137,6 +144,17 @@ pub fn train_dlp(a: TrainDlpArgs) -> Result<()> {
                 (t.cfg.warmup_steps, t.cfg.noisy_steps)
             );
         }
+        for (flag, asked, had) in [
+            ("--glimpse-lr", a.glimpse_lr, t.cfg.glimpse_lr),
+            ("--glimpse-adam-eps", a.glimpse_adam_eps, t.cfg.glimpse_adam_eps),
+        ] {
+            if asked.is_some() && asked != had {
+                bail!(
+                    "{} was trained with {flag} {had:?}, not {asked:?}: use another --out",
+                    ckpt.display()
+                );
+            }
+        }
         println!("resuming {} at epoch {} step {}", ckpt.display(), t.epoch, t.step);
         trim_log(&a.out.join(LOG_FILE), t.step)?;
         (t, vm, m)
@@ -153,6 +171,8 @@ pub fn train_dlp(a: TrainDlpArgs) -> Result<()> {
         }
         cfg.warmup_steps = a.warmup_steps;
         cfg.noisy_steps = a.noisy_steps;
+        cfg.glimpse_lr = a.glimpse_lr.or(cfg.glimpse_lr);
+        cfg.glimpse_adam_eps = a.glimpse_adam_eps.or(cfg.glimpse_adam_eps);
         cfg.validate().map_err(anyhow::Error::msg)?;
         let (vm, m) = new_model(&cfg, a.seed, &dev)?;
         let t = Trainer::new(&cfg, &vm, a.seed)?;

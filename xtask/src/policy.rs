@@ -745,6 +745,8 @@ mod tests {
             max_minutes: None,
             warmup_steps: None,
             noisy_steps: None,
+            glimpse_lr: None,
+            glimpse_adam_eps: None,
             out: dlp_dir.clone(),
             seed: 0,
             checkpoint_every: 100,

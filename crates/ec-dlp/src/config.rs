@@ -53,6 +53,15 @@ pub struct Config {
     pub kl_balance: f64,
     pub lr: f64,
     pub adam_eps: f64,
+    /// Adam learning rate and eps for the glimpse autoencoder alone (the features encoder
+    /// `feat.*` and the particle decoder `dec.*`); `None`: `lr` / `adam_eps`. Not in the
+    /// original, which has one parameter group: with its lr 2e-4 and eps 1e-4 the decoded
+    /// glimpses stay grey for thousands of steps (ARCHITECTURE, DLP), while a higher lr and a
+    /// small eps for every module keeps the particles off the cubes.
+    #[serde(default)]
+    pub glimpse_lr: Option<f64>,
+    #[serde(default)]
+    pub glimpse_adam_eps: Option<f64>,
     /// Learning-rate decay per epoch (StepLR, step 1).
     pub lr_gamma: f64,
     pub batch: usize,
@@ -103,6 +112,8 @@ impl Config {
             kl_balance: 0.001,
             lr: 2e-4,
             adam_eps: 1e-4,
+            glimpse_lr: None,
+            glimpse_adam_eps: None,
             lr_gamma: 0.95,
             batch: 64,
             warmup_epochs: 1,
@@ -272,7 +283,11 @@ impl Config {
             ("adam_eps", self.adam_eps),
             ("lr_gamma", self.lr_gamma),
         ];
-        for (name, v) in pos {
+        let optional =
+            [("glimpse_lr", self.glimpse_lr), ("glimpse_adam_eps", self.glimpse_adam_eps)];
+        for (name, v) in
+            pos.into_iter().chain(optional.into_iter().filter_map(|(n, v)| Some((n, v?))))
+        {
             if !(v.is_finite() && v > 0.0) {
                 return err(format!("{name} must be finite and > 0, got {v}"));
             }
@@ -341,11 +356,19 @@ mod tests {
         assert!(c.validate().expect_err("order").contains("noisy_steps"));
         c.noisy_steps = Some(300);
         c.validate().expect("step schedule");
+        let mut c = Config::cpu();
+        c.glimpse_lr = Some(0.0);
+        assert!(c.validate().expect_err("glimpse lr").contains("glimpse_lr"));
+        c.glimpse_lr = Some(1e-3);
+        c.glimpse_adam_eps = Some(f64::NAN);
+        assert!(c.validate().expect_err("glimpse eps").contains("glimpse_adam_eps"));
         // Configs written before the step schedule existed still load.
         let mut v = serde_json::to_value(Config::cpu()).expect("json");
         let o = v.as_object_mut().expect("object");
         o.remove("warmup_steps");
         o.remove("noisy_steps");
+        o.remove("glimpse_lr");
+        o.remove("glimpse_adam_eps");
         assert_eq!(serde_json::from_value::<Config>(v).expect("old config"), Config::cpu());
     }
 }
