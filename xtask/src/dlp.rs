@@ -57,13 +57,17 @@ pub struct TrainDlpArgs {
     /// warm-up; instead of the preset's two epochs). Needs --warmup-steps.
     #[arg(long, requires = "warmup_steps")]
     pub noisy_steps: Option<usize>,
-    /// Adam learning rate of the glimpse autoencoder alone (features encoder and particle
-    /// decoder; the rest keeps the preset's lr). Not in the original: see ARCHITECTURE, DLP.
+    /// Adam learning rate of the --fast-modules alone (the rest keeps the preset's lr). Not
+    /// in the original: see ARCHITECTURE, DLP.
     #[arg(long)]
-    pub glimpse_lr: Option<f64>,
-    /// Adam eps of the glimpse autoencoder alone (the rest keeps the preset's eps).
+    pub fast_lr: Option<f64>,
+    /// Adam eps of the --fast-modules alone (the rest keeps the preset's eps).
     #[arg(long)]
-    pub glimpse_adam_eps: Option<f64>,
+    pub fast_adam_eps: Option<f64>,
+    /// The modules of the second parameter group (prior, attr, feat, dec, bg_enc, bg_dec;
+    /// default: the config's, feat and dec in the presets).
+    #[arg(long, value_delimiter = ',', num_args = 1..)]
+    pub fast_modules: Option<Vec<String>>,
     /// Stop (with a checkpoint) after this many minutes of training; resume later.
     #[arg(long)]
     pub max_minutes: Option<f64>,
@@ -145,8 +149,8 @@ pub fn train_dlp(a: TrainDlpArgs) -> Result<()> {
             );
         }
         for (flag, asked, had) in [
-            ("--glimpse-lr", a.glimpse_lr, t.cfg.glimpse_lr),
-            ("--glimpse-adam-eps", a.glimpse_adam_eps, t.cfg.glimpse_adam_eps),
+            ("--fast-lr", a.fast_lr, t.cfg.fast_lr),
+            ("--fast-adam-eps", a.fast_adam_eps, t.cfg.fast_adam_eps),
         ] {
             if asked.is_some() && asked != had {
                 bail!(
@@ -154,6 +158,13 @@ pub fn train_dlp(a: TrainDlpArgs) -> Result<()> {
                     ckpt.display()
                 );
             }
+        }
+        if a.fast_modules.as_ref().is_some_and(|m| *m != t.cfg.fast_modules) {
+            bail!(
+                "{} was trained with --fast-modules {:?}: use another --out",
+                ckpt.display(),
+                t.cfg.fast_modules
+            );
         }
         println!("resuming {} at epoch {} step {}", ckpt.display(), t.epoch, t.step);
         trim_log(&a.out.join(LOG_FILE), t.step)?;
@@ -171,8 +182,11 @@ pub fn train_dlp(a: TrainDlpArgs) -> Result<()> {
         }
         cfg.warmup_steps = a.warmup_steps;
         cfg.noisy_steps = a.noisy_steps;
-        cfg.glimpse_lr = a.glimpse_lr.or(cfg.glimpse_lr);
-        cfg.glimpse_adam_eps = a.glimpse_adam_eps.or(cfg.glimpse_adam_eps);
+        cfg.fast_lr = a.fast_lr.or(cfg.fast_lr);
+        cfg.fast_adam_eps = a.fast_adam_eps.or(cfg.fast_adam_eps);
+        if let Some(m) = &a.fast_modules {
+            cfg.fast_modules = m.clone();
+        }
         cfg.validate().map_err(anyhow::Error::msg)?;
         let (vm, m) = new_model(&cfg, a.seed, &dev)?;
         let t = Trainer::new(&cfg, &vm, a.seed)?;
@@ -519,6 +533,32 @@ fn colour_visible(img: &[u8], r: usize, row: f32, col: f32, colour: [f32; 3]) ->
     })
 }
 
+/// The centroid (row, col) of the pixels within `half` pixels (a square window) of
+/// (`row`, `col`) whose colour points the way of `colour` (as in [`colour_visible`]).
+fn colour_centroid(
+    img: &[u8],
+    r: usize,
+    row: f32,
+    col: f32,
+    colour: [f32; 3],
+    half: i64,
+) -> Option<(f32, f32)> {
+    let (ri, ci) = (row.round() as i64, col.round() as i64);
+    let norm = |v: [f32; 3]| (v[0] * v[0] + v[1] * v[1] + v[2] * v[2]).sqrt();
+    let (mut sy, mut sx, mut n) = (0f32, 0f32, 0f32);
+    for y in (ri - half).max(0)..=(ri + half).min(r as i64 - 1) {
+        for x in (ci - half).max(0)..=(ci + half).min(r as i64 - 1) {
+            let at = |ch: usize| f32::from(img[(ch * r + y as usize) * r + x as usize]) / 255.0;
+            let p = [at(0), at(1), at(2)];
+            let dot = p[0] * colour[0] + p[1] * colour[1] + p[2] * colour[2];
+            if norm(p) > 0.1 && dot > 0.95 * norm(p) * norm(colour) {
+                (sy, sx, n) = (sy + y as f32, sx + x as f32, n + 1.0);
+            }
+        }
+    }
+    (n > 0.0).then(|| (sy / n, sx / n))
+}
+
 /// Held-out PSNR and cube coverage: for every visible cube (its colour shows at its
 /// projected centre), is there a particle with transparency > 0.5 within `radius` pixels?
 /// Cubes whose centre projects into the image but is hidden (by the arm, mostly) are
@@ -535,6 +575,13 @@ pub fn dlp_eval(a: DlpEvalArgs) -> Result<()> {
     let r = cfg.image_size;
     let (mut se, mut covered, mut cubes, mut hidden) = (0f64, 0usize, 0usize, 0usize);
     let (mut chroma_x, mut chroma_rec) = (0f64, 0f64);
+    // Per view: the (row, col) offset from a visible cube's centre to its nearest particle of
+    // transparency > 0.5, summed over cubes that have one within 2 × radius (a systematic
+    // shift shows here), and their count.
+    let mut shift = vec![([0f64; 2], 0usize); cams.len()];
+    // The same for the centroid of the cube's colour within 4 px of its projected centre: a
+    // check of the projection itself.
+    let mut centroid = shift.clone();
     let t0 = Instant::now();
     for start in (0..n).step_by(32) {
         let idx: Vec<usize> = (start..(start + 32).min(n)).collect();
@@ -580,13 +627,27 @@ pub fn dlp_eval(a: DlpEvalArgs) -> Result<()> {
                     continue;
                 }
                 cubes += 1;
-                let hit = (0..m).any(|k| {
-                    let j = b * m + k;
-                    let to_px = |u: f32| (u + 1.0) / 2.0 * (r - 1) as f32;
-                    let (dy, dx) = (to_px(z[2 * j]) - row, to_px(z[2 * j + 1]) - col);
-                    on[j] > 0.5 && (dy * dy + dx * dx).sqrt() <= a.radius
-                });
-                covered += usize::from(hit);
+                if let Some((cy, cx)) = colour_centroid(val.pixels(i), r, row, col, colour, 4) {
+                    let s = &mut centroid[rf.view];
+                    s.0[0] += f64::from(cy - row);
+                    s.0[1] += f64::from(cx - col);
+                    s.1 += 1;
+                }
+                let to_px = |u: f32| (u + 1.0) / 2.0 * (r - 1) as f32;
+                let nearest = (0..m)
+                    .map(|k| b * m + k)
+                    .filter(|&j| on[j] > 0.5)
+                    .map(|j| (to_px(z[2 * j]) - row, to_px(z[2 * j + 1]) - col))
+                    .min_by(|p, q| p.0.hypot(p.1).total_cmp(&q.0.hypot(q.1)));
+                let Some((dy, dx)) = nearest else { continue };
+                let d = dy.hypot(dx);
+                covered += usize::from(d <= a.radius);
+                if d <= 2.0 * a.radius {
+                    let s = &mut shift[rf.view];
+                    s.0[0] += f64::from(dy);
+                    s.0[1] += f64::from(dx);
+                    s.1 += 1;
+                }
             }
         }
     }
@@ -597,6 +658,22 @@ pub fn dlp_eval(a: DlpEvalArgs) -> Result<()> {
         100.0 * covered as f64 / cubes.max(1) as f64,
         t0.elapsed().as_secs_f64()
     );
+    for (v, (sum, k)) in shift.iter().enumerate() {
+        let k = (*k).max(1) as f64;
+        println!(
+            "view {v}: mean offset (row, col) from a cube's centre to its nearest visible particle within {} px: ({:+.2}, {:+.2}) px",
+            2.0 * a.radius,
+            sum[0] / k,
+            sum[1] / k
+        );
+        let (c, n) = &centroid[v];
+        let n = (*n).max(1) as f64;
+        println!(
+            "view {v}: mean offset (row, col) from a cube's projected centre to the centroid of its colour: ({:+.2}, {:+.2}) px",
+            c[0] / n,
+            c[1] / n
+        );
+    }
     println!(
         "colour: the reconstructions keep {:.0}% of the input's chroma (mean |RGB − grey|)",
         100.0 * chroma_rec / chroma_x.max(1e-12)

@@ -53,15 +53,18 @@ pub struct Config {
     pub kl_balance: f64,
     pub lr: f64,
     pub adam_eps: f64,
-    /// Adam learning rate and eps for the glimpse autoencoder alone (the features encoder
-    /// `feat.*` and the particle decoder `dec.*`); `None`: `lr` / `adam_eps`. Not in the
-    /// original, which has one parameter group: with its lr 2e-4 and eps 1e-4 the decoded
-    /// glimpses stay grey for thousands of steps (ARCHITECTURE, DLP), while a higher lr and a
-    /// small eps for every module keeps the particles off the cubes.
-    #[serde(default)]
-    pub glimpse_lr: Option<f64>,
-    #[serde(default)]
-    pub glimpse_adam_eps: Option<f64>,
+    /// A second Adam parameter group: the modules named in `fast_modules` (top-level names:
+    /// `prior`, `attr`, `feat`, `dec`, `bg_enc`, `bg_dec`) train with `fast_lr` and
+    /// `fast_adam_eps` where these are set (both decay with `lr_gamma` as `lr` does). Not in
+    /// the original, which has one group: with its lr 2e-4 and eps 1e-4 the decoded glimpses
+    /// stay grey for thousands of steps, while a higher lr and a small eps for every module
+    /// keeps the particles off the cubes (ARCHITECTURE, DLP).
+    #[serde(default, alias = "glimpse_lr")]
+    pub fast_lr: Option<f64>,
+    #[serde(default, alias = "glimpse_adam_eps")]
+    pub fast_adam_eps: Option<f64>,
+    #[serde(default = "default_fast_modules")]
+    pub fast_modules: Vec<String>,
     /// Learning-rate decay per epoch (StepLR, step 1).
     pub lr_gamma: f64,
     pub batch: usize,
@@ -80,7 +83,21 @@ pub struct Config {
     pub noisy_alpha_std: f64,
 }
 
+/// The DLP's top-level modules (parameter-name prefixes).
+pub const MODULES: [&str; 6] = ["prior", "attr", "feat", "dec", "bg_enc", "bg_dec"];
+
+/// The glimpse autoencoder: the features encoder and the particle decoder.
+fn default_fast_modules() -> Vec<String> {
+    vec!["feat".into(), "dec".into()]
+}
+
 impl Config {
+    /// Whether parameter `name` is in the `fast_modules` group.
+    pub fn is_fast(&self, name: &str) -> bool {
+        let top = name.split('.').next().unwrap_or(name);
+        self.fast_modules.iter().any(|m| m == top)
+    }
+
     /// ECRL's `dlp_push_5C/6C` configuration (dlp-spec §1).
     pub fn paper() -> Self {
         Self {
@@ -112,8 +129,9 @@ impl Config {
             kl_balance: 0.001,
             lr: 2e-4,
             adam_eps: 1e-4,
-            glimpse_lr: None,
-            glimpse_adam_eps: None,
+            fast_lr: None,
+            fast_adam_eps: None,
+            fast_modules: default_fast_modules(),
             lr_gamma: 0.95,
             batch: 64,
             warmup_epochs: 1,
@@ -283,14 +301,20 @@ impl Config {
             ("adam_eps", self.adam_eps),
             ("lr_gamma", self.lr_gamma),
         ];
-        let optional =
-            [("glimpse_lr", self.glimpse_lr), ("glimpse_adam_eps", self.glimpse_adam_eps)];
+        let optional = [("fast_lr", self.fast_lr), ("fast_adam_eps", self.fast_adam_eps)];
+
         for (name, v) in
             pos.into_iter().chain(optional.into_iter().filter_map(|(n, v)| Some((n, v?))))
         {
             if !(v.is_finite() && v > 0.0) {
                 return err(format!("{name} must be finite and > 0, got {v}"));
             }
+        }
+        if let Some(m) = self.fast_modules.iter().find(|m| !MODULES.contains(&m.as_str())) {
+            return err(format!(
+                "fast_modules: unknown module '{m}' (known: {})",
+                MODULES.join(", ")
+            ));
         }
         if self.batch == 0 {
             return err("batch must be ≥ 1".into());
@@ -357,18 +381,32 @@ mod tests {
         c.noisy_steps = Some(300);
         c.validate().expect("step schedule");
         let mut c = Config::cpu();
-        c.glimpse_lr = Some(0.0);
-        assert!(c.validate().expect_err("glimpse lr").contains("glimpse_lr"));
-        c.glimpse_lr = Some(1e-3);
-        c.glimpse_adam_eps = Some(f64::NAN);
-        assert!(c.validate().expect_err("glimpse eps").contains("glimpse_adam_eps"));
+        c.fast_lr = Some(0.0);
+        assert!(c.validate().expect_err("fast lr").contains("fast_lr"));
+        c.fast_lr = Some(1e-3);
+        c.fast_adam_eps = Some(f64::NAN);
+        assert!(c.validate().expect_err("fast eps").contains("fast_adam_eps"));
+        c.fast_adam_eps = Some(1e-8);
+        c.fast_modules.push("decoder".into());
+        assert!(c.validate().expect_err("module").contains("unknown module 'decoder'"));
         // Configs written before the step schedule existed still load.
         let mut v = serde_json::to_value(Config::cpu()).expect("json");
         let o = v.as_object_mut().expect("object");
         o.remove("warmup_steps");
         o.remove("noisy_steps");
-        o.remove("glimpse_lr");
-        o.remove("glimpse_adam_eps");
-        assert_eq!(serde_json::from_value::<Config>(v).expect("old config"), Config::cpu());
+        o.remove("fast_lr");
+        o.remove("fast_adam_eps");
+        o.remove("fast_modules");
+        assert_eq!(serde_json::from_value::<Config>(v.clone()).expect("old config"), Config::cpu());
+        // The group's first names: the glimpse autoencoder's lr and eps.
+        let o = v.as_object_mut().expect("object");
+        o.insert("glimpse_lr".into(), 1e-3.into());
+        o.insert("glimpse_adam_eps".into(), 1e-8.into());
+        let c = serde_json::from_value::<Config>(v).expect("glimpse_lr config");
+        assert_eq!(
+            (c.fast_lr, c.fast_adam_eps, c.is_fast("dec.fc.0.weight")),
+            (Some(1e-3), Some(1e-8), true)
+        );
+        assert!(!c.is_fast("bg_dec.final_conv.weight") && !c.is_fast("attr.cnn.keymap.weight"));
     }
 }

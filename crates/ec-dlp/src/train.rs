@@ -43,12 +43,6 @@ fn sorted_vars(varmap: &VarMap) -> (Vec<String>, Vec<Var>) {
     named.into_iter().unzip()
 }
 
-/// Whether a parameter belongs to the glimpse autoencoder (features encoder and particle
-/// decoder), the group `Config::glimpse_lr` / `glimpse_adam_eps` apply to.
-pub fn is_glimpse_autoencoder(name: &str) -> bool {
-    name.starts_with("feat.") || name.starts_with("dec.")
-}
-
 /// A freshly initialised model (seeded) and its parameters, on the fused kernels.
 pub fn new_model(cfg: &Config, seed: u64, dev: &Device) -> Result<(VarMap, Dlp)> {
     new_model_with(cfg, seed, dev, Kernels::Fused)
@@ -246,13 +240,13 @@ impl Trainer {
         let step =
             |lr, eps| ec_kernels::AdamStep { lr, beta1: 0.9, beta2: 0.999, eps, t: self.adam_t };
         let base = step(lr, self.cfg.adam_eps);
-        let glimpse = step(
-            self.cfg.glimpse_lr.map_or(lr, |g| g * lr / self.cfg.lr),
-            self.cfg.glimpse_adam_eps.unwrap_or(self.cfg.adam_eps),
+        let fast = step(
+            self.cfg.fast_lr.map_or(lr, |f| f * lr / self.cfg.lr),
+            self.cfg.fast_adam_eps.unwrap_or(self.cfg.adam_eps),
         );
         for (k, var) in self.vars.iter().enumerate() {
             let Some(g) = grads.get(var.as_tensor()) else { continue };
-            let s = if is_glimpse_autoencoder(&self.names[k]) { glimpse } else { base };
+            let s = if self.cfg.is_fast(&self.names[k]) { fast } else { base };
             // Gradients computed by ops on tracked tensors carry their op graph: without the
             // detach the Adam moments would keep every step's graph alive (an OOM kill at 16 GB).
             let g = &g.detach();
@@ -496,7 +490,9 @@ mod tests {
         // Warm-up: the glimpse loss still trains the decoder and the features encoder.
         let out = model.forward(&x, Phase { warmup: true, noisy: true }, Some(&mut rng))?;
         let grads = elbo(&cfg, &x, &out, Phase { warmup: true, noisy: true })?.total.backward()?;
-        for (name, var) in names.iter().zip(&vars).filter(|(n, _)| is_glimpse_autoencoder(n)) {
+        for (name, var) in
+            names.iter().zip(&vars).filter(|(n, _)| n.starts_with("dec.") || n.starts_with("feat."))
+        {
             let g = grads
                 .get(var.as_tensor())
                 .ok_or_else(|| candle_core::Error::msg(format!("no grad for {name}")))?;
@@ -505,15 +501,16 @@ mod tests {
         Ok(())
     }
 
-    /// `glimpse_lr` moves the features encoder and particle decoder, and only them, at its own
-    /// rate: Adam's first step moves each weight by about lr (eps ≪ |g|).
+    /// `fast_lr` moves the `fast_modules`, and only them, at its own rate: Adam's first step
+    /// moves each weight by about lr (eps ≪ |g|).
     #[test]
-    fn the_glimpse_autoencoder_has_its_own_learning_rate() -> Result<()> {
+    fn the_fast_modules_have_their_own_learning_rate() -> Result<()> {
         let mut cfg = tiny();
         cfg.lr = 1e-3;
         cfg.adam_eps = 1e-12;
-        cfg.glimpse_lr = Some(1e-5);
-        cfg.glimpse_adam_eps = Some(1e-12);
+        cfg.fast_lr = Some(1e-5);
+        cfg.fast_adam_eps = Some(1e-12);
+        cfg.fast_modules = vec!["dec".into(), "bg_enc".into()];
         let dev = Device::Cpu;
         let set = squares(4, 32, 0);
         let (vm, model) = new_model(&cfg, 1, &dev)?;
@@ -521,18 +518,18 @@ mod tests {
         let before = vars.iter().map(|v| v.as_tensor().copy()).collect::<Result<Vec<_>>>()?;
         let mut t = Trainer::new(&cfg, &vm, 3)?;
         run(&mut t, &model, &set, 1)?;
-        let (mut glimpse, mut rest) = (0, 0);
+        let (mut fast, mut rest) = (0, 0);
         for ((name, var), b) in names.iter().zip(&vars).zip(&before) {
             let moved = (var.as_tensor() - b)?.abs()?.max_all()?.to_scalar::<f32>()?;
-            if is_glimpse_autoencoder(name) {
-                glimpse += 1;
+            if name.starts_with("dec.") || name.starts_with("bg_enc.") {
+                fast += 1;
                 assert!(moved > 0.0 && moved <= 1.01e-5, "{name} moved {moved}");
             } else {
                 rest += 1;
                 assert!(moved > 0.9e-3 && moved <= 1.01e-3, "{name} moved {moved}");
             }
         }
-        assert!(glimpse > 10 && rest > 10, "{glimpse} glimpse parameters, {rest} others");
+        assert!(fast > 10 && rest > 10, "{fast} fast parameters, {rest} others");
         Ok(())
     }
 
