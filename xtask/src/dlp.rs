@@ -57,15 +57,16 @@ pub struct TrainDlpArgs {
     /// warm-up; instead of the preset's two epochs). Needs --warmup-steps.
     #[arg(long, requires = "warmup_steps")]
     pub noisy_steps: Option<usize>,
-    /// Adam learning rate of the --fast-modules alone (the rest keeps the preset's lr). Not
-    /// in the original: see ARCHITECTURE, DLP.
+    /// Adam learning rate of the --fast-modules alone (the rest keeps the preset's lr; the cpu
+    /// preset has 1e-3, the paper preset none). Not in the original, which has one group
+    /// (`--fast-lr 2e-4 --fast-adam-eps 1e-4` gives it back): see ARCHITECTURE, DLP.
     #[arg(long)]
     pub fast_lr: Option<f64>,
-    /// Adam eps of the --fast-modules alone (the rest keeps the preset's eps).
+    /// Adam eps of the --fast-modules alone (cpu preset: 1e-8).
     #[arg(long)]
     pub fast_adam_eps: Option<f64>,
-    /// The modules of the second parameter group (prior, attr, feat, dec, bg_enc, bg_dec;
-    /// default: the config's, feat and dec in the presets).
+    /// The modules of the second parameter group (of prior, attr, feat, dec, bg_enc, bg_dec;
+    /// cpu preset: feat, dec, bg_enc, bg_dec).
     #[arg(long, value_delimiter = ',', num_args = 1..)]
     pub fast_modules: Option<Vec<String>>,
     /// Stop (with a checkpoint) after this many minutes of training; resume later.

@@ -60,6 +60,8 @@ fn squares(n: usize, r: usize) -> Res<ImageSet> {
 fn synth(steps: usize, lr: f64, warm: bool, eps: Option<f64>) -> Res<()> {
     let dev = Device::Cpu;
     let mut cfg = ec_dlp::Config::cpu();
+    // One Adam group, as in the runs ARCHITECTURE reports.
+    (cfg.fast_lr, cfg.fast_adam_eps) = (None, None);
     cfg.lr = lr;
     if let Some(eps) = eps {
         cfg.adam_eps = eps;

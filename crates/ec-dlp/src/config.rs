@@ -154,7 +154,11 @@ impl Config {
     /// - `beta_kl` 0.025 = 0.1 · (64/128)²: the reconstruction sums 4× fewer pixels than at
     ///   128 px while the per-particle KLs do not shrink, and at 0.1 the attribute posterior
     ///   collapsed to the prior (offset, scale and depth KL exactly 0 for 1,700 steps);
-    /// - networks about 4× narrower than the paper's (CPU time).
+    /// - networks about 4× narrower than the paper's (CPU time);
+    /// - the appearance modules (features encoder, particle decoder, background encoder and
+    ///   decoder) train with Adam lr 1e-3, eps 1e-8; the prior and the attribute encoder keep
+    ///   the original's 2e-4 / 1e-4. In 55 minutes this gave 27.6 dB and 75 % of visible cubes
+    ///   covered against 24.3 dB and 63 % with one group, whose decodes stay grey.
     pub fn cpu() -> Self {
         Self {
             image_size: 64,
@@ -175,6 +179,9 @@ impl Config {
             bg_fc: vec![32, 64, 128],
             beta_kl: 0.025,
             batch: 16,
+            fast_lr: Some(1e-3),
+            fast_adam_eps: Some(1e-8),
+            fast_modules: ["feat", "dec", "bg_enc", "bg_dec"].map(String::from).to_vec(),
             ..Self::paper()
         }
     }
@@ -389,15 +396,24 @@ mod tests {
         c.fast_adam_eps = Some(1e-8);
         c.fast_modules.push("decoder".into());
         assert!(c.validate().expect_err("module").contains("unknown module 'decoder'"));
-        // Configs written before the step schedule existed still load.
-        let mut v = serde_json::to_value(Config::cpu()).expect("json");
+        // Configs written before the step schedule and the second Adam group existed still
+        // load, as one group.
+        let old = Config {
+            warmup_steps: None,
+            noisy_steps: None,
+            fast_lr: None,
+            fast_adam_eps: None,
+            fast_modules: default_fast_modules(),
+            ..Config::cpu()
+        };
+        let mut v = serde_json::to_value(&old).expect("json");
         let o = v.as_object_mut().expect("object");
         o.remove("warmup_steps");
         o.remove("noisy_steps");
         o.remove("fast_lr");
         o.remove("fast_adam_eps");
         o.remove("fast_modules");
-        assert_eq!(serde_json::from_value::<Config>(v.clone()).expect("old config"), Config::cpu());
+        assert_eq!(serde_json::from_value::<Config>(v.clone()).expect("old config"), old);
         // The group's first names: the glimpse autoencoder's lr and eps.
         let o = v.as_object_mut().expect("object");
         o.insert("glimpse_lr".into(), 1e-3.into());

@@ -437,8 +437,11 @@ mod tests {
             batch: 4,
             warmup_epochs: 0,
             noisy_epochs: 0,
-            // The overfit and resume tests were tuned with the paper's weight.
+            // The overfit and resume tests were tuned with the paper's weight and one Adam
+            // group.
             beta_kl: 0.1,
+            fast_lr: None,
+            fast_adam_eps: None,
             ..Config::cpu()
         }
     }
