@@ -513,29 +513,29 @@ pub struct DlpEvalArgs {
     pub radius: f32,
 }
 
-/// Whether a cube of palette `colour` shows at pixel (row, col) of a u8 CHW image or one of its 8
-/// neighbours: some pixel's RGB points the way of the palette colour (cosine > 0.95; shading
-/// scales brightness, not hue) and is not black. Table, floor and arm are grey, so an
-/// occluded cube fails.
-fn colour_visible(img: &[u8], r: usize, row: f32, col: f32, colour: [f32; 3]) -> bool {
-    let (ri, ci) = (row.round() as i64, col.round() as i64);
+/// Whether pixel (y, x) of a u8 CHW image of side r has the palette `colour`: its RGB points
+/// the way of the colour (cosine > 0.95; shading scales brightness, not hue) and is not
+/// black. Table, floor and arm are grey. Pixels outside the image do not match.
+fn pixel_matches(img: &[u8], r: usize, y: i64, x: i64, colour: [f32; 3]) -> bool {
+    if y < 0 || x < 0 || y as usize >= r || x as usize >= r {
+        return false;
+    }
     let norm = |v: [f32; 3]| (v[0] * v[0] + v[1] * v[1] + v[2] * v[2]).sqrt();
-    (-1..=1).any(|dy| {
-        (-1..=1).any(|dx| {
-            let (y, x) = (ri + dy, ci + dx);
-            if y < 0 || x < 0 || y as usize >= r || x as usize >= r {
-                return false;
-            }
-            let at = |ch: usize| f32::from(img[(ch * r + y as usize) * r + x as usize]) / 255.0;
-            let p = [at(0), at(1), at(2)];
-            let dot = p[0] * colour[0] + p[1] * colour[1] + p[2] * colour[2];
-            norm(p) > 0.1 && dot > 0.95 * norm(p) * norm(colour)
-        })
-    })
+    let at = |ch: usize| f32::from(img[(ch * r + y as usize) * r + x as usize]) / 255.0;
+    let p = [at(0), at(1), at(2)];
+    let dot = p[0] * colour[0] + p[1] * colour[1] + p[2] * colour[2];
+    norm(p) > 0.1 && dot > 0.95 * norm(p) * norm(colour)
 }
 
-/// The centroid (row, col) of the pixels within `half` pixels (a square window) of
-/// (`row`, `col`) whose colour points the way of `colour` (as in [`colour_visible`]).
+/// Whether a cube of palette `colour` shows at pixel (row, col) or one of its 8 neighbours
+/// ([`pixel_matches`]), so an occluded cube fails.
+fn colour_visible(img: &[u8], r: usize, row: f32, col: f32, colour: [f32; 3]) -> bool {
+    let (ri, ci) = (row.round() as i64, col.round() as i64);
+    (-1..=1).any(|dy| (-1..=1).any(|dx| pixel_matches(img, r, ri + dy, ci + dx, colour)))
+}
+
+/// The centroid (row, col) of the pixels of `colour` ([`pixel_matches`]) within a square of
+/// half side `half` around (`row`, `col`).
 fn colour_centroid(
     img: &[u8],
     r: usize,
@@ -545,19 +545,34 @@ fn colour_centroid(
     half: i64,
 ) -> Option<(f32, f32)> {
     let (ri, ci) = (row.round() as i64, col.round() as i64);
-    let norm = |v: [f32; 3]| (v[0] * v[0] + v[1] * v[1] + v[2] * v[2]).sqrt();
     let (mut sy, mut sx, mut n) = (0f32, 0f32, 0f32);
-    for y in (ri - half).max(0)..=(ri + half).min(r as i64 - 1) {
-        for x in (ci - half).max(0)..=(ci + half).min(r as i64 - 1) {
-            let at = |ch: usize| f32::from(img[(ch * r + y as usize) * r + x as usize]) / 255.0;
-            let p = [at(0), at(1), at(2)];
-            let dot = p[0] * colour[0] + p[1] * colour[1] + p[2] * colour[2];
-            if norm(p) > 0.1 && dot > 0.95 * norm(p) * norm(colour) {
+    for y in ri - half..=ri + half {
+        for x in ci - half..=ci + half {
+            if pixel_matches(img, r, y, x, colour) {
                 (sy, sx, n) = (sy + y as f32, sx + x as f32, n + 1.0);
             }
         }
     }
     (n > 0.0).then(|| (sy / n, sx / n))
+}
+
+/// A running mean of (row, col) offsets.
+#[derive(Clone, Copy, Default)]
+struct MeanOffset {
+    sum: [f64; 2],
+    n: usize,
+}
+
+impl MeanOffset {
+    fn add(&mut self, dy: f32, dx: f32) {
+        self.sum[0] += f64::from(dy);
+        self.sum[1] += f64::from(dx);
+        self.n += 1;
+    }
+    fn mean(&self) -> (f64, f64) {
+        let n = self.n.max(1) as f64;
+        (self.sum[0] / n, self.sum[1] / n)
+    }
 }
 
 /// Held-out PSNR and cube coverage: for every visible cube (its colour shows at its
@@ -579,7 +594,7 @@ pub fn dlp_eval(a: DlpEvalArgs) -> Result<()> {
     // Per view: the (row, col) offset from a visible cube's centre to its nearest particle of
     // transparency > 0.5, summed over cubes that have one within 2 × radius (a systematic
     // shift shows here), and their count.
-    let mut shift = vec![([0f64; 2], 0usize); cams.len()];
+    let mut shift = vec![MeanOffset::default(); cams.len()];
     // The same for the centroid of the cube's colour within 4 px of its projected centre: a
     // check of the projection itself.
     let mut centroid = shift.clone();
@@ -629,10 +644,7 @@ pub fn dlp_eval(a: DlpEvalArgs) -> Result<()> {
                 }
                 cubes += 1;
                 if let Some((cy, cx)) = colour_centroid(val.pixels(i), r, row, col, colour, 4) {
-                    let s = &mut centroid[rf.view];
-                    s.0[0] += f64::from(cy - row);
-                    s.0[1] += f64::from(cx - col);
-                    s.1 += 1;
+                    centroid[rf.view].add(cy - row, cx - col);
                 }
                 let to_px = |u: f32| (u + 1.0) / 2.0 * (r - 1) as f32;
                 let nearest = (0..m)
@@ -644,10 +656,7 @@ pub fn dlp_eval(a: DlpEvalArgs) -> Result<()> {
                 let d = dy.hypot(dx);
                 covered += usize::from(d <= a.radius);
                 if d <= 2.0 * a.radius {
-                    let s = &mut shift[rf.view];
-                    s.0[0] += f64::from(dy);
-                    s.0[1] += f64::from(dx);
-                    s.1 += 1;
+                    shift[rf.view].add(dy, dx);
                 }
             }
         }
@@ -659,20 +668,14 @@ pub fn dlp_eval(a: DlpEvalArgs) -> Result<()> {
         100.0 * covered as f64 / cubes.max(1) as f64,
         t0.elapsed().as_secs_f64()
     );
-    for (v, (sum, k)) in shift.iter().enumerate() {
-        let k = (*k).max(1) as f64;
+    for (v, (s, c)) in shift.iter().zip(&centroid).enumerate() {
+        let ((sy, sx), (cy, cx)) = (s.mean(), c.mean());
         println!(
-            "view {v}: mean offset (row, col) from a cube's centre to its nearest visible particle within {} px: ({:+.2}, {:+.2}) px",
-            2.0 * a.radius,
-            sum[0] / k,
-            sum[1] / k
+            "view {v}: mean offset (row, col) from a cube's centre to its nearest visible particle within {} px: ({sy:+.2}, {sx:+.2}) px",
+            2.0 * a.radius
         );
-        let (c, n) = &centroid[v];
-        let n = (*n).max(1) as f64;
         println!(
-            "view {v}: mean offset (row, col) from a cube's projected centre to the centroid of its colour: ({:+.2}, {:+.2}) px",
-            c[0] / n,
-            c[1] / n
+            "view {v}: mean offset (row, col) from a cube's projected centre to the centroid of its colour: ({cy:+.2}, {cx:+.2}) px"
         );
     }
     println!(
@@ -684,7 +687,7 @@ pub fn dlp_eval(a: DlpEvalArgs) -> Result<()> {
 
 #[cfg(test)]
 mod tests {
-    use super::colour_visible;
+    use super::{MeanOffset, colour_centroid, colour_visible};
 
     /// A 5×5 CHW image: grey table (0.8) with one pixel of `rgb` at (row, col).
     fn image_with(row: usize, col: usize, rgb: [f32; 3]) -> Vec<u8> {
@@ -709,5 +712,25 @@ mod tests {
         assert!(!colour_visible(&image_with(2, 2, [0.4, 0.4, 0.4]), 5, 2.0, 2.0, red));
         // Off the image: hidden, no panic.
         assert!(!colour_visible(&img, 5, -3.0, 9.0, red));
+    }
+
+    #[test]
+    fn the_colour_centroid_is_where_the_colour_is() {
+        let red = [0.6, 0.1, 0.0];
+        let mut img = image_with(1, 3, red);
+        // A second red pixel at (3, 4).
+        for (ch, v) in [153u8, 25, 0].into_iter().enumerate() {
+            img[(ch * 5 + 3) * 5 + 4] = v;
+        }
+        let (y, x) = colour_centroid(&img, 5, 2.0, 2.0, red, 2).expect("two red pixels");
+        assert!((y - 2.0).abs() < 1e-6 && (x - 3.5).abs() < 1e-6, "({y}, {x})");
+        // Half side 1 around (0, 0): neither pixel; off the image: none, no panic.
+        assert_eq!(colour_centroid(&img, 5, 0.0, 0.0, red, 1), None);
+        assert_eq!(colour_centroid(&img, 5, -9.0, 9.0, red, 2), None);
+        let mut m = MeanOffset::default();
+        assert_eq!(m.mean(), (0.0, 0.0));
+        m.add(1.0, -2.0);
+        m.add(2.0, 0.0);
+        assert_eq!(m.mean(), (1.5, -1.0));
     }
 }

@@ -1,5 +1,6 @@
 //! DLP training (dlp-spec §11): Adam (lr 2e-4, betas 0.9/0.999, eps 1e-4, no weight decay)
-//! over all parameters, StepLR 0.95 per epoch, drop-last shuffled batches, warm-up and noisy
+//! over all parameters, or with its own lr and eps for `Config::fast_modules` (the cpu
+//! preset; the logged `lr` is the other group's), StepLR 0.95 per epoch, drop-last shuffled batches, warm-up and noisy
 //! epochs; checkpoints that resume exactly (weights, Adam moments, RNG, position in the epoch,
 //! config), written atomically and validated on load. The Adam follows
 //! `ec_diffusion::train` (copied: the two crates share no dependency).
