@@ -598,6 +598,9 @@ pub fn dlp_eval(a: DlpEvalArgs) -> Result<()> {
     // The same for the centroid of the cube's colour within 4 px of its projected centre: a
     // check of the projection itself.
     let mut centroid = shift.clone();
+    // And from a cube's centre to the nearest of the prior's L proposals (they anchor the
+    // particles): where a shift starts.
+    let mut prior_shift = shift.clone();
     let t0 = Instant::now();
     for start in (0..n).step_by(32) {
         let idx: Vec<usize> = (start..(start + 32).min(n)).collect();
@@ -615,6 +618,7 @@ pub fn dlp_eval(a: DlpEvalArgs) -> Result<()> {
         chroma_rec += chroma(&o.rec)?;
         let z = o.z.flatten_all()?.to_vec1::<f32>()?;
         let on = o.obj_on.flatten_all()?.to_vec1::<f32>()?;
+        let kp_p = o.kp_p.flatten_all()?.to_vec1::<f32>()?;
         for (b, &i) in idx.iter().enumerate() {
             let rf = val.refs[i];
             let ds = &datasets[rf.dataset];
@@ -647,12 +651,19 @@ pub fn dlp_eval(a: DlpEvalArgs) -> Result<()> {
                     centroid[rf.view].add(cy - row, cx - col);
                 }
                 let to_px = |u: f32| (u + 1.0) / 2.0 * (r - 1) as f32;
-                let nearest = (0..m)
-                    .map(|k| b * m + k)
-                    .filter(|&j| on[j] > 0.5)
-                    .map(|j| (to_px(z[2 * j]) - row, to_px(z[2 * j + 1]) - col))
-                    .min_by(|p, q| p.0.hypot(p.1).total_cmp(&q.0.hypot(q.1)));
-                let Some((dy, dx)) = nearest else { continue };
+                let offset =
+                    |p: &[f32], j: usize| (to_px(p[2 * j]) - row, to_px(p[2 * j + 1]) - col);
+                let nearest = |it: &mut dyn Iterator<Item = (f32, f32)>| {
+                    it.min_by(|p, q| p.0.hypot(p.1).total_cmp(&q.0.hypot(q.1)))
+                };
+                let l = cfg.n_kp_prior;
+                if let Some((dy, dx)) = nearest(&mut (b * l..(b + 1) * l).map(|j| offset(&kp_p, j)))
+                    && dy.hypot(dx) <= 2.0 * a.radius
+                {
+                    prior_shift[rf.view].add(dy, dx);
+                }
+                let opaque = (b * m..(b + 1) * m).filter(|&j| on[j] > 0.5);
+                let Some((dy, dx)) = nearest(&mut opaque.map(|j| offset(&z, j))) else { continue };
                 let d = dy.hypot(dx);
                 covered += usize::from(d <= a.radius);
                 if d <= 2.0 * a.radius {
@@ -668,10 +679,10 @@ pub fn dlp_eval(a: DlpEvalArgs) -> Result<()> {
         100.0 * covered as f64 / cubes.max(1) as f64,
         t0.elapsed().as_secs_f64()
     );
-    for (v, (s, c)) in shift.iter().zip(&centroid).enumerate() {
-        let ((sy, sx), (cy, cx)) = (s.mean(), c.mean());
+    for (v, ((s, c), p)) in shift.iter().zip(&centroid).zip(&prior_shift).enumerate() {
+        let ((sy, sx), (cy, cx), (py, px)) = (s.mean(), c.mean(), p.mean());
         println!(
-            "view {v}: mean offset (row, col) from a cube's centre to its nearest visible particle within {} px: ({sy:+.2}, {sx:+.2}) px",
+            "view {v}: mean offset (row, col) from a cube's centre to its nearest visible particle within {} px: ({sy:+.2}, {sx:+.2}) px; to its nearest prior proposal: ({py:+.2}, {px:+.2}) px",
             2.0 * a.radius
         );
         println!(
