@@ -160,7 +160,8 @@ pub fn train_dlp(a: TrainDlpArgs) -> Result<()> {
                 );
             }
         }
-        if a.fast_modules.as_ref().is_some_and(|m| *m != t.cfg.fast_modules) {
+        let set = |m: &[String]| m.iter().cloned().collect::<std::collections::BTreeSet<_>>();
+        if a.fast_modules.as_ref().is_some_and(|m| set(m) != set(&t.cfg.fast_modules)) {
             bail!(
                 "{} was trained with --fast-modules {:?}: use another --out",
                 ckpt.display(),
@@ -598,8 +599,8 @@ pub fn dlp_eval(a: DlpEvalArgs) -> Result<()> {
     // The same for the centroid of the cube's colour within 4 px of its projected centre: a
     // check of the projection itself.
     let mut centroid = shift.clone();
-    // And from a cube's centre to the nearest of the prior's L proposals (they anchor the
-    // particles): where a shift starts.
+    // And from a cube's centre to the nearest of the particles' M anchors (the first M prior
+    // proposals): where a shift starts.
     let mut prior_shift = shift.clone();
     let t0 = Instant::now();
     for start in (0..n).step_by(32) {
@@ -656,8 +657,9 @@ pub fn dlp_eval(a: DlpEvalArgs) -> Result<()> {
                 let nearest = |it: &mut dyn Iterator<Item = (f32, f32)>| {
                     it.min_by(|p, q| p.0.hypot(p.1).total_cmp(&q.0.hypot(q.1)))
                 };
+                // The first M proposals are the particles' anchors (dlp-spec §4.4).
                 let l = cfg.n_kp_prior;
-                if let Some((dy, dx)) = nearest(&mut (b * l..(b + 1) * l).map(|j| offset(&kp_p, j)))
+                if let Some((dy, dx)) = nearest(&mut (b * l..b * l + m).map(|j| offset(&kp_p, j)))
                     && dy.hypot(dx) <= 2.0 * a.radius
                 {
                     prior_shift[rf.view].add(dy, dx);
@@ -682,7 +684,7 @@ pub fn dlp_eval(a: DlpEvalArgs) -> Result<()> {
     for (v, ((s, c), p)) in shift.iter().zip(&centroid).zip(&prior_shift).enumerate() {
         let ((sy, sx), (cy, cx), (py, px)) = (s.mean(), c.mean(), p.mean());
         println!(
-            "view {v}: mean offset (row, col) from a cube's centre to its nearest visible particle within {} px: ({sy:+.2}, {sx:+.2}) px; to its nearest prior proposal: ({py:+.2}, {px:+.2}) px",
+            "view {v}: mean offset (row, col) from a cube's centre to its nearest visible particle within {} px: ({sy:+.2}, {sx:+.2}) px; to its nearest anchor (prior proposal): ({py:+.2}, {px:+.2}) px",
             2.0 * a.radius
         );
         println!(

@@ -311,7 +311,7 @@ fn build_plan(s: &Sizes) -> Vec<Stage> {
             st.push(Stage {
                 kind: "dlp",
                 label: task.name().into(),
-                config: json!({"images": imgs.iter().map(|&i| hash_of(&st, i)).collect::<Vec<_>>(), "preset": s.dlp_preset, "epochs": s.dlp_epochs, "batch": s.dlp_batch, "seed": 0}),
+                config: json!({"images": imgs.iter().map(|&i| hash_of(&st, i)).collect::<Vec<_>>(), "preset": s.dlp_preset, "dlp_config": ec_dlp::Config::preset(s.dlp_preset).ok(), "epochs": s.dlp_epochs, "batch": s.dlp_batch, "seed": 0}),
                 resumable: true,
                 est_secs: (n_img * s.dlp_epochs) as f64 * 0.9 * rate::DLP_IMAGE * cost,
                 job: Job::Dlp { images: imgs, preset: s.dlp_preset, epochs: s.dlp_epochs, batch: s.dlp_batch },

@@ -317,6 +317,11 @@ impl Config {
                 return err(format!("{name} must be finite and > 0, got {v}"));
             }
         }
+        if let Some((i, m)) =
+            self.fast_modules.iter().enumerate().find(|(i, m)| self.fast_modules[..*i].contains(m))
+        {
+            return err(format!("fast_modules: '{m}' is listed twice (at {i})"));
+        }
         if let Some(m) = self.fast_modules.iter().find(|m| !MODULES.contains(&m.as_str())) {
             return err(format!(
                 "fast_modules: unknown module '{m}' (known: {})",
@@ -396,6 +401,8 @@ mod tests {
         c.fast_adam_eps = Some(1e-8);
         c.fast_modules.push("decoder".into());
         assert!(c.validate().expect_err("module").contains("unknown module 'decoder'"));
+        c.fast_modules = vec!["dec".into(), "feat".into(), "dec".into()];
+        assert!(c.validate().expect_err("twice").contains("'dec' is listed twice"));
         // Configs written before the step schedule and the second Adam group existed still
         // load, as one group.
         let old = Config {

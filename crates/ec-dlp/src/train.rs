@@ -1,9 +1,10 @@
-//! DLP training (dlp-spec §11): Adam (lr 2e-4, betas 0.9/0.999, eps 1e-4, no weight decay)
-//! over all parameters, or with its own lr and eps for `Config::fast_modules` (the cpu
-//! preset; the logged `lr` is the other group's), StepLR 0.95 per epoch, drop-last shuffled batches, warm-up and noisy
-//! epochs; checkpoints that resume exactly (weights, Adam moments, RNG, position in the epoch,
-//! config), written atomically and validated on load. The Adam follows
-//! `ec_diffusion::train` (copied: the two crates share no dependency).
+//! DLP training (dlp-spec §11): Adam (betas 0.9/0.999, no weight decay; the original's lr
+//! 2e-4 and eps 1e-4 over all parameters, or a second lr and eps for `Config::fast_modules`
+//! as in the cpu preset, where the logged `lr` is the first group's), StepLR 0.95 per epoch,
+//! drop-last shuffled batches, warm-up and noisy epochs; checkpoints that resume exactly
+//! (weights, Adam moments, RNG, position in the epoch, config), written atomically and
+//! validated on load. The Adam follows `ec_diffusion::train` (copied: the two crates share no
+//! dependency).
 //!
 //! Parameters are handled in name order, so updates and checkpoints do not depend on hash-map
 //! iteration order.
@@ -484,6 +485,11 @@ mod tests {
         let grads = elbo(&cfg, &x, &out, Phase::NORMAL)?.total.backward()?;
         let (names, vars) = sorted_vars(&vm);
         assert!(names.len() > 50, "{} parameters", names.len());
+        // `fast_modules` names modules by these prefixes, so every parameter must have one.
+        for name in &names {
+            let top = name.split('.').next().unwrap_or_default();
+            assert!(crate::config::MODULES.contains(&top), "{name}: module '{top}' not in MODULES");
+        }
         for (name, var) in names.iter().zip(&vars) {
             let g = grads
                 .get(var.as_tensor())
