@@ -87,6 +87,41 @@ pub struct TrainDlpArgs {
     pub val_images: usize,
 }
 
+impl TrainDlpArgs {
+    /// Sets the config fields these flags give (the others stay).
+    fn override_config(&self, cfg: &mut Config) {
+        if let Some(b) = self.batch {
+            cfg.batch = b;
+        }
+        if self.warmup_steps.is_some() {
+            // clap requires both.
+            (cfg.warmup_steps, cfg.noisy_steps) = (self.warmup_steps, self.noisy_steps);
+        }
+        cfg.fast_lr = self.fast_lr.or(cfg.fast_lr);
+        cfg.fast_adam_eps = self.fast_adam_eps.or(cfg.fast_adam_eps);
+        if let Some(m) = &self.fast_modules {
+            cfg.fast_modules = m.clone();
+        }
+    }
+}
+
+/// The config fields in which `b` differs from `a` (`fast_modules` compared as a set).
+fn config_differences(a: &Config, b: &Config) -> Result<Vec<String>> {
+    let json = |c: &Config| -> Result<serde_json::Map<String, serde_json::Value>> {
+        let mut c = c.clone();
+        c.fast_modules.sort();
+        match serde_json::to_value(&c)? {
+            serde_json::Value::Object(m) => Ok(m),
+            _ => bail!("a DLP config serialises to an object"),
+        }
+    };
+    let (a, b) = (json(a)?, json(b)?);
+    Ok(a.iter()
+        .filter(|(k, v)| b.get(*k) != Some(v))
+        .map(|(k, v)| format!("{k} ({v}, not {})", b[k]))
+        .collect())
+}
+
 fn open_all(paths: &[PathBuf]) -> Result<Vec<Dataset>> {
     paths
         .iter()
@@ -141,31 +176,15 @@ pub fn train_dlp(a: TrainDlpArgs) -> Result<()> {
     let ckpt = a.out.join(CHECKPOINT_DIR);
     let (mut trainer, varmap, model) = if ckpt.join(TRAINER_STATE).exists() {
         let (t, vm, m) = Trainer::load(&ckpt, &dev)?;
-        let asked = (a.warmup_steps, a.noisy_steps);
-        if asked != (None, None) && asked != (t.cfg.warmup_steps, t.cfg.noisy_steps) {
+        // The flags given must agree with the checkpoint's config.
+        let mut asked = t.cfg.clone();
+        a.override_config(&mut asked);
+        let differ = config_differences(&t.cfg, &asked)?;
+        if !differ.is_empty() {
             bail!(
-                "{} was trained with warm-up/noisy steps {:?}, not {asked:?}: use another --out",
+                "{} was trained with another {}: drop the flags or use another --out",
                 ckpt.display(),
-                (t.cfg.warmup_steps, t.cfg.noisy_steps)
-            );
-        }
-        for (flag, asked, had) in [
-            ("--fast-lr", a.fast_lr, t.cfg.fast_lr),
-            ("--fast-adam-eps", a.fast_adam_eps, t.cfg.fast_adam_eps),
-        ] {
-            if asked.is_some() && asked != had {
-                bail!(
-                    "{} was trained with {flag} {had:?}, not {asked:?}: use another --out",
-                    ckpt.display()
-                );
-            }
-        }
-        let set = |m: &[String]| m.iter().cloned().collect::<std::collections::BTreeSet<_>>();
-        if a.fast_modules.as_ref().is_some_and(|m| set(m) != set(&t.cfg.fast_modules)) {
-            bail!(
-                "{} was trained with --fast-modules {:?}: use another --out",
-                ckpt.display(),
-                t.cfg.fast_modules
+                differ.join(", ")
             );
         }
         println!("resuming {} at epoch {} step {}", ckpt.display(), t.epoch, t.step);
@@ -179,16 +198,7 @@ pub fn train_dlp(a: TrainDlpArgs) -> Result<()> {
             .with_context(|| format!("{}: not a DLP config", p.display()))?,
             None => Config::preset(&a.preset).map_err(anyhow::Error::msg)?,
         };
-        if let Some(b) = a.batch {
-            cfg.batch = b;
-        }
-        cfg.warmup_steps = a.warmup_steps;
-        cfg.noisy_steps = a.noisy_steps;
-        cfg.fast_lr = a.fast_lr.or(cfg.fast_lr);
-        cfg.fast_adam_eps = a.fast_adam_eps.or(cfg.fast_adam_eps);
-        if let Some(m) = &a.fast_modules {
-            cfg.fast_modules = m.clone();
-        }
+        a.override_config(&mut cfg);
         cfg.validate().map_err(anyhow::Error::msg)?;
         let (vm, m) = new_model(&cfg, a.seed, &dev)?;
         let t = Trainer::new(&cfg, &vm, a.seed)?;
@@ -700,7 +710,7 @@ pub fn dlp_eval(a: DlpEvalArgs) -> Result<()> {
 
 #[cfg(test)]
 mod tests {
-    use super::{MeanOffset, colour_centroid, colour_visible};
+    use super::{MeanOffset, colour_centroid, colour_visible, config_differences};
 
     /// A 5×5 CHW image: grey table (0.8) with one pixel of `rgb` at (row, col).
     fn image_with(row: usize, col: usize, rgb: [f32; 3]) -> Vec<u8> {
@@ -745,5 +755,17 @@ mod tests {
         m.add(1.0, -2.0);
         m.add(2.0, 0.0);
         assert_eq!(m.mean(), (1.5, -1.0));
+    }
+
+    #[test]
+    fn config_differences_name_the_fields() {
+        let a = ec_dlp::Config::cpu();
+        let mut b = a.clone();
+        b.fast_modules.reverse();
+        assert!(config_differences(&a, &b).expect("objects").is_empty(), "order does not count");
+        b.fast_lr = Some(2e-3);
+        b.batch = 8;
+        let d = config_differences(&a, &b).expect("objects");
+        assert_eq!(d, ["batch (16, not 8)", "fast_lr (0.001, not 0.002)"]);
     }
 }
