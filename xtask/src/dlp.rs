@@ -486,9 +486,8 @@ pub fn dlp_viz(a: DlpVizArgs) -> Result<()> {
                     }
                 }
                 for k in 0..cfg.n_kp_enc {
-                    let to_px = |u: f32| {
-                        (u + 1.0) / 2.0 * (r - 1) as f32 * scale as f32 + scale as f32 / 2.0
-                    };
+                    // The centre of the upscaled pixel.
+                    let to_px = |u: f32| kp_to_px(u, r) * scale as f32 + scale as f32 / 2.0;
                     let color = if on[k] > 0.5 { [0, 220, 0] } else { [220, 0, 0] };
                     cross(&mut kp, side, to_px(z[2 * k]), to_px(z[2 * k + 1]), color);
                 }
@@ -522,6 +521,12 @@ pub struct DlpEvalArgs {
     /// Distance in pixels within which a particle counts as on a cube.
     #[arg(long, default_value_t = 2.0)]
     pub radius: f32,
+}
+
+/// A DLP keypoint coordinate in [-1, 1] as a pixel coordinate of an image of side `r`
+/// (align corners: -1 and 1 are the centres of the first and last pixels).
+fn kp_to_px(u: f32, r: usize) -> f32 {
+    (u + 1.0) / 2.0 * (r - 1) as f32
 }
 
 /// Whether pixel (y, x) of a u8 CHW image of side r has the palette `colour`: its RGB points
@@ -661,9 +666,9 @@ pub fn dlp_eval(a: DlpEvalArgs) -> Result<()> {
                 if let Some((cy, cx)) = colour_centroid(val.pixels(i), r, row, col, colour, 4) {
                     centroid[rf.view].add(cy - row, cx - col);
                 }
-                let to_px = |u: f32| (u + 1.0) / 2.0 * (r - 1) as f32;
-                let offset =
-                    |p: &[f32], j: usize| (to_px(p[2 * j]) - row, to_px(p[2 * j + 1]) - col);
+                let offset = |p: &[f32], j: usize| {
+                    (kp_to_px(p[2 * j], r) - row, kp_to_px(p[2 * j + 1], r) - col)
+                };
                 let nearest = |it: &mut dyn Iterator<Item = (f32, f32)>| {
                     it.min_by(|p, q| p.0.hypot(p.1).total_cmp(&q.0.hypot(q.1)))
                 };

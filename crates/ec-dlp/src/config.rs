@@ -309,7 +309,6 @@ impl Config {
             ("lr_gamma", self.lr_gamma),
         ];
         let optional = [("fast_lr", self.fast_lr), ("fast_adam_eps", self.fast_adam_eps)];
-
         for (name, v) in
             pos.into_iter().chain(optional.into_iter().filter_map(|(n, v)| Some((n, v?))))
         {

@@ -192,7 +192,12 @@ impl Trainer {
 
     /// The learning rate of the current epoch (StepLR, gamma per epoch).
     pub fn lr(&self) -> f64 {
-        self.cfg.lr * self.cfg.lr_gamma.powi(self.epoch as i32)
+        self.decayed(self.cfg.lr)
+    }
+
+    /// A group's base learning rate after this epoch's StepLR decay.
+    fn decayed(&self, base: f64) -> f64 {
+        base * self.cfg.lr_gamma.powi(self.epoch as i32)
     }
 
     /// Phase of the next optimiser step.
@@ -243,7 +248,7 @@ impl Trainer {
             |lr, eps| ec_kernels::AdamStep { lr, beta1: 0.9, beta2: 0.999, eps, t: self.adam_t };
         let base = step(lr, self.cfg.adam_eps);
         let fast = step(
-            self.cfg.fast_lr.map_or(lr, |f| f * lr / self.cfg.lr),
+            self.decayed(self.cfg.fast_lr.unwrap_or(self.cfg.lr)),
             self.cfg.fast_adam_eps.unwrap_or(self.cfg.adam_eps),
         );
         for (k, var) in self.vars.iter().enumerate() {
