@@ -69,6 +69,10 @@ pub struct TrainDlpArgs {
     /// cpu preset: feat, dec, bg_enc, bg_dec).
     #[arg(long, value_delimiter = ',', num_args = 1..)]
     pub fast_modules: Option<Vec<String>>,
+    /// Weight of the centring term (each decoded glimpse's alpha centroid pulled to the
+    /// glimpse centre; not in the original, 0 in the paper preset): see ARCHITECTURE, DLP.
+    #[arg(long)]
+    pub centre_weight: Option<f64>,
     /// Stop (with a checkpoint) after this many minutes of training; resume later.
     #[arg(long)]
     pub max_minutes: Option<f64>,
@@ -88,6 +92,17 @@ pub struct TrainDlpArgs {
 }
 
 impl TrainDlpArgs {
+    /// The config before the flags' overrides: the --config file, or the preset.
+    fn base_config(&self) -> Result<Config> {
+        match &self.config {
+            Some(p) => serde_json::from_slice::<Config>(
+                &std::fs::read(p).with_context(|| format!("reading {}", p.display()))?,
+            )
+            .with_context(|| format!("{}: not a DLP config", p.display())),
+            None => Config::preset(&self.preset).map_err(anyhow::Error::msg),
+        }
+    }
+
     /// Sets the config fields these flags give (the others stay).
     fn override_config(&self, cfg: &mut Config) {
         if let Some(b) = self.batch {
@@ -102,6 +117,7 @@ impl TrainDlpArgs {
         if let Some(m) = &self.fast_modules {
             cfg.fast_modules = m.clone();
         }
+        cfg.centre_weight = self.centre_weight.unwrap_or(cfg.centre_weight);
     }
 }
 
@@ -176,28 +192,27 @@ pub fn train_dlp(a: TrainDlpArgs) -> Result<()> {
     let ckpt = a.out.join(CHECKPOINT_DIR);
     let (mut trainer, varmap, model) = if ckpt.join(TRAINER_STATE).exists() {
         let (t, vm, m) = Trainer::load(&ckpt, &dev)?;
-        // The flags given must agree with the checkpoint's config.
-        let mut asked = t.cfg.clone();
+        // The config the flags ask for (preset or --config, then the overrides) must be the
+        // checkpoint's, and so must the seed.
+        let mut asked = a.base_config()?;
         a.override_config(&mut asked);
-        let differ = config_differences(&t.cfg, &asked)?;
+        let mut differ = config_differences(&t.cfg, &asked)?;
+        if t.seed != a.seed {
+            differ.push(format!("seed ({}, not {})", t.seed, a.seed));
+        }
         if !differ.is_empty() {
             bail!(
-                "{} was trained with another {}: drop the flags or use another --out",
+                "{} was trained with another {}: give the flags it was trained with (or --config {}), or use another --out",
                 ckpt.display(),
-                differ.join(", ")
+                differ.join(", "),
+                a.out.join("config.json").display()
             );
         }
         println!("resuming {} at epoch {} step {}", ckpt.display(), t.epoch, t.step);
         trim_log(&a.out.join(LOG_FILE), t.step)?;
         (t, vm, m)
     } else {
-        let mut cfg = match &a.config {
-            Some(p) => serde_json::from_slice::<Config>(
-                &std::fs::read(p).with_context(|| format!("reading {}", p.display()))?,
-            )
-            .with_context(|| format!("{}: not a DLP config", p.display()))?,
-            None => Config::preset(&a.preset).map_err(anyhow::Error::msg)?,
-        };
+        let mut cfg = a.base_config()?;
         a.override_config(&mut cfg);
         cfg.validate().map_err(anyhow::Error::msg)?;
         let (vm, m) = new_model(&cfg, a.seed, &dev)?;
@@ -269,8 +284,17 @@ pub fn train_dlp(a: TrainDlpArgs) -> Result<()> {
             let ms = recent.iter().sum::<f64>() / recent.len() as f64;
             let l = s.loss;
             pb.set_message(format!(
-                "ep {} loss {:.1} rec {:.1} ch {:.1} off {:.1} sc {:.1} d {:.2} on {:.2} f {:.1} | {ms:.0} ms/step",
-                s.epoch, l.total, l.rec, l.chamfer, l.offset, l.scale, l.depth, l.obj_on, l.features
+                "ep {} loss {:.1} rec {:.1} ch {:.1} off {:.1} sc {:.1} d {:.2} on {:.2} f {:.1} c {:.2} | {ms:.0} ms/step",
+                s.epoch,
+                l.total,
+                l.rec,
+                l.chamfer,
+                l.offset,
+                l.scale,
+                l.depth,
+                l.obj_on,
+                l.features,
+                l.centre
             ));
         }
         if trainer.step.is_multiple_of(a.checkpoint_every) {
@@ -516,8 +540,10 @@ pub struct DlpEvalArgs {
     pub data: Vec<PathBuf>,
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
-    #[arg(long, default_value_t = 1000)]
-    pub images: usize,
+    /// Held-out images to evaluate, spread evenly over the held-out set (which is ordered by
+    /// dataset); default all of them.
+    #[arg(long)]
+    pub images: Option<usize>,
     /// Distance in pixels within which a particle counts as on a cube.
     #[arg(long, default_value_t = 2.0)]
     pub radius: f32,
@@ -603,7 +629,8 @@ pub fn dlp_eval(a: DlpEvalArgs) -> Result<()> {
     let refs: Vec<&Dataset> = datasets.iter().collect();
     let val: ImageSet = load_splits(&refs, cfg.image_size, a.seed)?.val;
     let cams = ec_render::Camera::paper_views();
-    let n = val.len().min(a.images);
+    let picks = val.spread(a.images.unwrap_or(usize::MAX));
+    let n = picks.len();
     let r = cfg.image_size;
     let (mut se, mut covered, mut cubes, mut hidden) = (0f64, 0usize, 0usize, 0usize);
     let (mut chroma_x, mut chroma_rec) = (0f64, 0f64);
@@ -617,13 +644,26 @@ pub fn dlp_eval(a: DlpEvalArgs) -> Result<()> {
     // And from a cube's centre to the nearest of the particles' M anchors (the first M prior
     // proposals): where a shift starts.
     let mut prior_shift = shift.clone();
+    // The anchors' offset by where the cube's centre falls within its prior patch (row and
+    // col modulo the patch size, rounded): a keypoint mapping that is off by a stretch, not a
+    // shift, shows as a slope here.
+    let ps = cfg.patch_size;
+    // Squared error on the pixels within 3 px of a visible cube's centre, and elsewhere.
+    let (mut se_near, mut se_far, mut n_near) = (0f64, 0f64, 0usize);
+    let mut by_phase = vec![[MeanOffset::default(), MeanOffset::default()]; ps];
+    // Coverage by palette colour (covered, visible), and what the missed cubes have near them.
+    let n_col = ec_sim_push::geometry::PALETTE.len();
+    let mut by_colour = vec![(0usize, 0usize); n_col];
+    let (mut miss_transparent, mut miss_crowded) = (0usize, 0usize);
     let t0 = Instant::now();
-    for start in (0..n).step_by(32) {
-        let idx: Vec<usize> = (start..(start + 32).min(n)).collect();
-        let x = val.batch(&idx, &dev)?;
+    for idx in picks.chunks(32) {
+        let x = val.batch(idx, &dev)?;
         let o = model.forward(&x, ec_dlp::Phase::NORMAL, None)?;
-        let mse = (&x - o.rec.clamp(0.0, 1.0)?)?.sqr()?.mean((1, 2, 3))?.to_vec1::<f32>()?;
+        let sq = (&x - o.rec.clamp(0.0, 1.0)?)?.sqr()?;
+        let mse = sq.mean((1, 2, 3))?.to_vec1::<f32>()?;
         se += mse.iter().map(|&v| f64::from(v)).sum::<f64>();
+        // Per-pixel squared error summed over channels, [B·H·W], for the split by region.
+        let px_err = sq.sum(1)?.flatten_all()?.to_vec1::<f32>()?;
         // Colour: mean |RGB − its grey level| of the input and of the reconstruction.
         let chroma = |t: &Tensor| -> Result<f64> {
             let t = t.clamp(0.0, 1.0)?;
@@ -642,14 +682,20 @@ pub fn dlp_eval(a: DlpEvalArgs) -> Result<()> {
             // Palette index of every object, as recorded by the collection.
             let colors = ds.read_episode_f32("colors", rf.episode)?;
             let m = cfg.n_kp_enc;
-            for (j, pose) in poses.chunks(7).enumerate() {
-                let p = glam::Vec3::new(pose[0], pose[1], pose[2]);
-                // Camera pixels have centres at +0.5; DLP pixel k is centre k.
-                let Some((col, row)) = cams[rf.view].project(p, r as u32) else { continue };
-                let (row, col) = (row - 0.5, col - 0.5);
-                let colour = colors
-                    .get(j)
-                    .and_then(|&c| ec_sim_push::geometry::PALETTE.get(c as usize))
+            // Camera pixels have centres at +0.5; DLP pixel k is centre k.
+            let centres: Vec<Option<(f32, f32)>> = poses
+                .chunks(7)
+                .map(|pose| {
+                    let p = glam::Vec3::new(pose[0], pose[1], pose[2]);
+                    cams[rf.view].project(p, r as u32).map(|(col, row)| (row - 0.5, col - 0.5))
+                })
+                .collect();
+            let mut near = vec![false; r * r];
+            for (j, centre) in centres.iter().enumerate() {
+                let Some((row, col)) = *centre else { continue };
+                let palette_index = colors.get(j).map(|&c| c as usize);
+                let colour = palette_index
+                    .and_then(|c| ec_sim_push::geometry::PALETTE.get(c))
                     .copied()
                     .with_context(|| {
                         format!(
@@ -663,6 +709,12 @@ pub fn dlp_eval(a: DlpEvalArgs) -> Result<()> {
                     continue;
                 }
                 cubes += 1;
+                let (ri, ci) = (row.round() as i64, col.round() as i64);
+                for y in (ri - 3).max(0)..=(ri + 3).min(r as i64 - 1) {
+                    for x in (ci - 3).max(0)..=(ci + 3).min(r as i64 - 1) {
+                        near[y as usize * r + x as usize] = true;
+                    }
+                }
                 if let Some((cy, cx)) = colour_centroid(val.pixels(i), r, row, col, colour, 4) {
                     centroid[rf.view].add(cy - row, cx - col);
                 }
@@ -678,13 +730,38 @@ pub fn dlp_eval(a: DlpEvalArgs) -> Result<()> {
                     && dy.hypot(dx) <= 2.0 * a.radius
                 {
                     prior_shift[rf.view].add(dy, dx);
+                    let phase = |u: f32| (u.round() as i64).rem_euclid(ps as i64) as usize;
+                    by_phase[phase(row)][0].add(dy, 0.0);
+                    by_phase[phase(col)][1].add(dx, 0.0);
                 }
                 let opaque = (b * m..(b + 1) * m).filter(|&j| on[j] > 0.5);
-                let Some((dy, dx)) = nearest(&mut opaque.map(|j| offset(&z, j))) else { continue };
-                let d = dy.hypot(dx);
-                covered += usize::from(d <= a.radius);
-                if d <= 2.0 * a.radius {
+                let hit = nearest(&mut opaque.map(|j| offset(&z, j)));
+                let d = hit.map_or(f32::INFINITY, |(dy, dx)| dy.hypot(dx));
+                let c = palette_index.unwrap_or(0).min(n_col - 1);
+                by_colour[c].1 += 1;
+                if d <= a.radius {
+                    covered += 1;
+                    by_colour[c].0 += 1;
+                } else {
+                    let near = |(dy, dx): (f32, f32)| dy.hypot(dx) <= a.radius;
+                    miss_transparent +=
+                        usize::from((b * m..(b + 1) * m).any(|j| near(offset(&z, j))));
+                    miss_crowded += usize::from(centres.iter().enumerate().any(|(k, o)| {
+                        k != j && o.is_some_and(|(y, x)| (y - row).hypot(x - col) <= 2.0 * a.radius)
+                    }));
+                }
+                if let Some((dy, dx)) = hit
+                    && d <= 2.0 * a.radius
+                {
                     shift[rf.view].add(dy, dx);
+                }
+            }
+            for (k, &is_near) in near.iter().enumerate() {
+                let e = f64::from(px_err[b * r * r + k]);
+                if is_near {
+                    (se_near, n_near) = (se_near + e, n_near + 1);
+                } else {
+                    se_far += e;
                 }
             }
         }
@@ -706,6 +783,41 @@ pub fn dlp_eval(a: DlpEvalArgs) -> Result<()> {
             "view {v}: mean offset (row, col) from a cube's projected centre to the centroid of its colour: ({cy:+.2}, {cx:+.2}) px"
         );
     }
+    let fmt = |k: usize| {
+        by_phase
+            .iter()
+            .map(|b| format!("{:+.2} ({})", b[k].mean().0, b[k].n))
+            .collect::<Vec<_>>()
+            .join(", ")
+    };
+    let share = |v: f64, of: f64| 100.0 * v / of.max(1e-12);
+    println!(
+        "squared error: {:.1}% on the {:.1}% of pixels within 3 px of a visible cube's centre, {:.1}% elsewhere",
+        share(se_near, se_near + se_far),
+        share(n_near as f64, (n * r * r) as f64),
+        share(se_far, se_near + se_far)
+    );
+    let missed = cubes - covered;
+    println!(
+        "missed cubes: {missed}; of them {miss_transparent} have a transparent particle (≤ 0.5) within {} px, {miss_crowded} another cube's centre within {} px",
+        a.radius,
+        2.0 * a.radius
+    );
+    let colours: Vec<String> = by_colour
+        .iter()
+        .zip(ec_sim_push::geometry::PALETTE_NAMES)
+        .filter(|((_, n), _)| *n > 0)
+        .map(|((c, n), name)| format!("{name} {:.1}% of {n}", 100.0 * *c as f64 / *n as f64))
+        .collect();
+    println!("covered by colour: {}", colours.join(", "));
+    println!(
+        "anchor row offset by the centre's row within its {ps}-px patch (0..{ps}): {}",
+        fmt(0)
+    );
+    println!(
+        "anchor col offset by the centre's col within its {ps}-px patch (0..{ps}): {}",
+        fmt(1)
+    );
     println!(
         "colour: the reconstructions keep {:.0}% of the input's chroma (mean |RGB − grey|)",
         100.0 * chroma_rec / chroma_x.max(1e-12)

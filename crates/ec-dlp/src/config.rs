@@ -51,6 +51,14 @@ pub struct Config {
     pub beta_rec: f64,
     /// Fixed weight on the feature and background KLs (0.001).
     pub kl_balance: f64,
+    /// Weight of the centring term (not in the original, 0 there): the squared offset of
+    /// each decoded glimpse's alpha centroid from the glimpse centre (glimpse units, −1..1),
+    /// summed over particles and averaged over the batch, outside the warm-up. Nothing in
+    /// the ELBO ties a particle's position to the middle of what it draws, so the particles
+    /// sit wherever the prior's heat put them (about 1 px below the cubes' centres at 64 px);
+    /// this term makes the position the centre of the particle's own alpha.
+    #[serde(default)]
+    pub centre_weight: f64,
     pub lr: f64,
     pub adam_eps: f64,
     /// A second Adam parameter group: the modules named in `fast_modules` (top-level names:
@@ -127,6 +135,7 @@ impl Config {
             beta_kl: 0.1,
             beta_rec: 1.0,
             kl_balance: 0.001,
+            centre_weight: 0.0,
             lr: 2e-4,
             adam_eps: 1e-4,
             fast_lr: None,
@@ -239,6 +248,12 @@ impl Config {
     pub fn validate(&self) -> Result<(), String> {
         let pow2 = |v: usize| v.is_power_of_two();
         let err = |m: String| Err(m);
+        if !(self.centre_weight >= 0.0 && self.centre_weight.is_finite()) {
+            return err(format!(
+                "centre_weight must be finite and ≥ 0, got {}",
+                self.centre_weight
+            ));
+        }
         if self.image_size < 16 || !pow2(self.image_size) {
             return err(format!("image_size must be a power of two ≥ 16, got {}", self.image_size));
         }

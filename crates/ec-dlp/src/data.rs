@@ -46,6 +46,15 @@ impl ImageSet {
         &self.pixels[i * n..(i + 1) * n]
     }
 
+    /// `n` image indices spread evenly over the set (all of it when `n` ≥ its size). The set
+    /// is ordered by dataset, so its first images are all from the first dataset: a subset for
+    /// validation or evaluation must be spread to see every dataset.
+    pub fn spread(&self, n: usize) -> Vec<usize> {
+        let len = self.len();
+        let n = n.min(len);
+        (0..n).map(|k| k * len / n).collect()
+    }
+
     fn image_len(&self) -> usize {
         3 * self.resolution * self.resolution
     }
@@ -117,4 +126,26 @@ pub fn load_splits(datasets: &[&Dataset], resolution: usize, seed: u64) -> Resul
         Ok(set)
     };
     Ok(Splits { train: read(train_eps)?, val: read(val_eps)? })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn set(n: usize) -> ImageSet {
+        let refs = (0..n).map(|i| ImageRef { dataset: i / 10, episode: 0, step: i % 10, view: 0 });
+        ImageSet::from_pixels(2, vec![0; n * 12], refs.collect()).expect("sizes agree")
+    }
+
+    #[test]
+    fn spread_reaches_every_dataset_of_an_ordered_set() {
+        let s = set(40); // datasets 0..4, ten images each, in order
+        let idx = s.spread(8);
+        assert_eq!(idx, [0, 5, 10, 15, 20, 25, 30, 35]);
+        let datasets: std::collections::BTreeSet<usize> =
+            idx.iter().map(|&i| s.refs[i].dataset).collect();
+        assert_eq!(datasets.len(), 4);
+        assert_eq!(s.spread(100), (0..40).collect::<Vec<_>>(), "all of a smaller set");
+        assert!(s.spread(0).is_empty());
+    }
 }

@@ -17,6 +17,8 @@ pub struct Loss {
     pub obj_on: Tensor,
     pub features: Tensor,
     pub bg: Tensor,
+    /// The centring term (unweighted; zero in the warm-up).
+    pub centre: Tensor,
 }
 
 /// The loss terms as numbers (the JSONL log).
@@ -31,6 +33,9 @@ pub struct LossValues {
     pub obj_on: f32,
     pub features: f32,
     pub bg: f32,
+    /// Absent in logs written before the centring term.
+    #[serde(default)]
+    pub centre: f32,
 }
 
 impl Loss {
@@ -46,6 +51,7 @@ impl Loss {
             obj_on: v(&self.obj_on)?,
             features: v(&self.features)?,
             bg: v(&self.bg)?,
+            centre: v(&self.centre)?,
         })
     }
 }
@@ -62,6 +68,7 @@ impl LossValues {
         self.obj_on += w * o.obj_on;
         self.features += w * o.features;
         self.bg += w * o.bg;
+        self.centre += w * o.centre;
     }
 }
 
@@ -82,6 +89,26 @@ pub fn chamfer_kl(mu: &Tensor, kp: &Tensor, sigma: f64) -> Result<Tensor> {
     let fwd = p.min(1)?.sum_all()?; // Σ_j min_i
     let rev = p.min(2)?.sum_all()?; // Σ_i min_j
     (fwd + rev)? / b as f64
+}
+
+/// Σ over glimpses of the squared offset of the alpha centroid from the glimpse centre,
+/// in glimpse coordinates (−1 at the first pixel centre, +1 at the last), averaged over the
+/// batch.
+///
+/// # Shapes
+/// `alpha` `[B, M, 1, S, S]` → scalar
+pub fn centring(alpha: &Tensor) -> Result<Tensor> {
+    let (b, m, _, s, s2) = alpha.dims5()?;
+    let a = alpha.reshape((b * m, s, s2))?;
+    let axis = |n: usize| -> Result<Tensor> {
+        let v: Vec<f32> = (0..n).map(|i| -1.0 + 2.0 * i as f32 / (n - 1).max(1) as f32).collect();
+        Tensor::from_vec(v, n, alpha.device())?.to_dtype(alpha.dtype())
+    };
+    let mass = (a.sum((1, 2))? + 1e-6)?; // [B·M]
+    let row = a.sum(2)?.broadcast_mul(&axis(s)?.unsqueeze(0)?)?.sum(1)?; // Σ α·u_row
+    let col = a.sum(1)?.broadcast_mul(&axis(s2)?.unsqueeze(0)?)?.sum(1)?;
+    let c2 = ((row / &mass)?.sqr()? + (col / &mass)?.sqr()?)?;
+    c2.sum_all()? / b as f64
 }
 
 /// The ELBO of one forward pass on images `x` `[B, 3, H, W]`.
@@ -105,8 +132,15 @@ pub fn elbo(cfg: &Config, x: &Tensor, o: &Output, phase: Phase) -> Result<Loss> 
     let bg = (gauss_kl_sum(&o.mu_bg, &o.lv_bg, 0.0, 0.0)? / b)?;
     let kl = (((((&chamfer + &offset)? + &depth)? + &scale)? + &obj_on)?
         + ((&features + &bg)? * cfg.kl_balance)?)?;
-    let total = ((&rec * cfg.beta_rec)? + (kl * cfg.beta_kl)?)?;
-    Ok(Loss { total, rec, chamfer, offset, scale, depth, obj_on, features, bg })
+    let mut total = ((&rec * cfg.beta_rec)? + (kl * cfg.beta_kl)?)?;
+    let centre = if phase.warmup || cfg.centre_weight == 0.0 {
+        rec.zeros_like()?
+    } else {
+        let c = centring(&o.dec_alpha)?;
+        total = (total + (&c * cfg.centre_weight)?)?;
+        c
+    };
+    Ok(Loss { total, rec, chamfer, offset, scale, depth, obj_on, features, bg, centre })
 }
 
 /// PSNR in dB of a reconstruction against images in [0, 1].
@@ -134,6 +168,26 @@ mod tests {
             4f64.ln(),
         )?;
         assert!((kl.to_scalar::<f64>()? - (2f64.ln() + 0.25 - 0.5)).abs() < 1e-12);
+        Ok(())
+    }
+
+    #[test]
+    fn centring_is_the_squared_alpha_centroid_in_glimpse_units() -> Result<()> {
+        let dev = Device::Cpu;
+        // A 5×5 glimpse (u = −1, −½, 0, ½, 1) with all alpha at (row 1, col 3): centroid
+        // (−½, ½), so 0.5; a second glimpse centred on its middle adds 0. Batch 2 halves it.
+        let mut a = vec![0f32; 4 * 25];
+        a[5 + 3] = 1.0;
+        a[25 + 2 * 5 + 2] = 0.7;
+        // Glimpse 3 splits its mass evenly between (2, 0) and (2, 4): centroid (0, 0).
+        a[2 * 25 + 10] = 0.5;
+        a[2 * 25 + 14] = 0.5;
+        // Glimpse 4: mass 3 at col 4 and 1 at col 0 on row 2: centroid (0, ½), 0.25.
+        a[3 * 25 + 14] = 3.0;
+        a[3 * 25 + 10] = 1.0;
+        let alpha = Tensor::from_vec(a, (2, 2, 1, 5, 5), &dev)?;
+        let v = centring(&alpha)?.to_scalar::<f32>()?;
+        assert!((v - (0.5 + 0.25) / 2.0).abs() < 1e-5, "{v}");
         Ok(())
     }
 

@@ -267,6 +267,8 @@ pub struct Output {
     /// Features-encoder crops `[B, M, 3, S, S]` (warm-up targets) and decoded RGB glimpses.
     pub glimpses: Tensor,
     pub dec_rgb: Tensor,
+    /// Decoded glimpse alphas `[B, M, 1, S, S]` (before pasting).
+    pub dec_alpha: Tensor,
     /// Reconstruction, foreground, background `[B, 3, H, W]`.
     pub rec: Tensor,
     pub fg: Tensor,
@@ -570,6 +572,7 @@ impl Dlp {
         let noise = if phase.noisy { rng.map(|r| (cfg.noisy_alpha_std, r)) } else { None };
         let (rec, fg, dec) = self.decode(&z, &z_scale, &z_depth, &obj_on, &z_f, &bg, noise)?;
         let dec_rgb = dec.narrow(2, 1, 3)?;
+        let dec_alpha = dec.narrow(2, 0, 1)?;
         Ok(Output {
             kp_p,
             mu,
@@ -592,6 +595,7 @@ impl Dlp {
             z_f,
             glimpses,
             dec_rgb,
+            dec_alpha,
             rec,
             fg,
             bg,

@@ -30,6 +30,8 @@ pub const MODEL_TENSORS: &str = "model.safetensors";
 pub const MODEL_META: &str = "dlp.json";
 pub const TRAINER_TENSORS: &str = "trainer.safetensors";
 pub const TRAINER_STATE: &str = "trainer.json";
+/// The optimiser step inside `trainer.safetensors` (one i64).
+const STEP_TENSOR: &str = "step";
 const MODEL_FORMAT: &str = "ec-dlp-model";
 const TRAINER_FORMAT: &str = "ec-dlp-trainer";
 const VERSION: u32 = 1;
@@ -133,6 +135,9 @@ pub struct StepLog {
     pub step: usize,
     pub epoch: usize,
     pub lr: f64,
+    /// The second group's lr (`fast_modules`), when the config has one.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub fast_lr: Option<f64>,
     #[serde(flatten)]
     pub loss: LossValues,
 }
@@ -247,10 +252,8 @@ impl Trainer {
         let step =
             |lr, eps| ec_kernels::AdamStep { lr, beta1: 0.9, beta2: 0.999, eps, t: self.adam_t };
         let base = step(lr, self.cfg.adam_eps);
-        let fast = step(
-            self.decayed(self.cfg.fast_lr.unwrap_or(self.cfg.lr)),
-            self.cfg.fast_adam_eps.unwrap_or(self.cfg.adam_eps),
-        );
+        let fast_lr = self.cfg.fast_lr.map(|l| self.decayed(l));
+        let fast = step(fast_lr.unwrap_or(lr), self.cfg.fast_adam_eps.unwrap_or(self.cfg.adam_eps));
         for (k, var) in self.vars.iter().enumerate() {
             let Some(g) = grads.get(var.as_tensor()) else { continue };
             let s = if self.cfg.is_fast(&self.names[k]) { fast } else { base };
@@ -268,7 +271,7 @@ impl Trainer {
             self.m[k] = m;
             self.v[k] = v;
         }
-        let log = StepLog { step: self.step + 1, epoch: self.epoch, lr, loss: values };
+        let log = StepLog { step: self.step + 1, epoch: self.epoch, lr, fast_lr, loss: values };
         self.step += 1;
         self.step_in_epoch += 1;
         Ok(log)
@@ -288,11 +291,11 @@ impl Trainer {
         max_images: usize,
         dev: &Device,
     ) -> Result<ValLog> {
-        let n = set.len().min(max_images);
+        // Spread over the set, which is ordered by dataset.
+        let picks = set.spread(max_images);
         let (mut loss, mut rec, mut se, mut count) = (0f64, 0f64, 0f64, 0usize);
-        for start in (0..n).step_by(self.cfg.batch) {
-            let idx: Vec<usize> = (start..(start + self.cfg.batch).min(n)).collect();
-            let x = set.batch(&idx, dev)?;
+        for idx in picks.chunks(self.cfg.batch) {
+            let x = set.batch(idx, dev)?;
             let out = model.forward(&x, Phase::NORMAL, None)?;
             let l = elbo(&self.cfg, &x, &out, Phase::NORMAL)?.values()?;
             let k = idx.len() as f64;
@@ -322,6 +325,10 @@ impl Trainer {
             map.insert(format!("adam_m.{name}"), self.m[k].clone());
             map.insert(format!("adam_v.{name}"), self.v[k].clone());
         }
+        // The step, so that a load can tell these tensors from another step's trainer.json
+        // (a crash between the two renames).
+        let dev = self.vars.first().map_or(Device::Cpu, |v| v.device().clone());
+        map.insert(STEP_TENSOR.into(), Tensor::new(&[self.step as i64], &dev)?);
         let path = dir.join(TRAINER_TENSORS);
         let tmp = temp_path(&path);
         candle_core::safetensors::save(&map, &tmp)?;
@@ -361,6 +368,20 @@ impl Trainer {
         let (vm, model) = new_model(&st.config, 0, dev)?;
         let tp = dir.join(TRAINER_TENSORS);
         let tensors = candle_core::safetensors::load(&tp, dev).map_err(|e| err(&tp, e))?;
+        // Absent in checkpoints written before the step was saved with the tensors.
+        if let Some(s) = tensors.get(STEP_TENSOR) {
+            let s = s.to_vec1::<i64>().map_err(|e| err(&tp, format!("'{STEP_TENSOR}': {e}")))?;
+            if s != [st.step as i64] {
+                return Err(err(
+                    &tp,
+                    format!(
+                        "holds step {s:?}, {} step {}: a torn checkpoint (a crash between the two writes); restore a copy or start a new run",
+                        sp.display(),
+                        st.step
+                    ),
+                ));
+            }
+        }
         assign(&vm, &tensors, "model.", &tp)?;
         let mut t = Self::new(&st.config, &vm, st.seed)?;
         for k in 0..t.names.len() {
@@ -591,6 +612,7 @@ mod tests {
         let mut cfg = tiny();
         cfg.warmup_epochs = 1;
         cfg.noisy_epochs = 1;
+        cfg.centre_weight = 1.0; // the centring term from the normal phase on
         let dev = Device::Cpu;
         let set = squares(8, 32, 5); // 2 steps per epoch: crosses the warm-up boundary
         let (vm, model) = new_model(&cfg, 4, &dev)?;
@@ -608,6 +630,29 @@ mod tests {
         assert_eq!((t2.step, t2.epoch, t2.step_in_epoch), (3, 1, 1));
         resumed.extend(run(&mut t2, &model2, &set, 2)?);
         assert_eq!(full, resumed);
+        Ok(())
+    }
+
+    #[test]
+    fn a_torn_checkpoint_is_refused() -> Result<()> {
+        let cfg = tiny();
+        let dev = Device::Cpu;
+        let set = squares(4, 32, 5);
+        let (vm, model) = new_model(&cfg, 4, &dev)?;
+        let mut t = Trainer::new(&cfg, &vm, 11)?;
+        let (old, new) = (
+            tempfile::tempdir().map_err(candle_core::Error::wrap)?,
+            tempfile::tempdir().map_err(candle_core::Error::wrap)?,
+        );
+        t.save(old.path())?;
+        run(&mut t, &model, &set, 1)?;
+        t.save(new.path())?;
+        assert_eq!(Trainer::load(new.path(), &dev)?.0.step, 1);
+        // The tensors of step 1 beside the trainer.json of step 0.
+        std::fs::copy(old.path().join(TRAINER_STATE), new.path().join(TRAINER_STATE))
+            .map_err(candle_core::Error::wrap)?;
+        let e = Trainer::load(new.path(), &dev).err().expect("refused").to_string();
+        assert!(e.contains("torn checkpoint") && e.contains(TRAINER_TENSORS), "{e}");
         Ok(())
     }
 
