@@ -654,6 +654,7 @@ pub fn dlp_eval(a: DlpEvalArgs) -> Result<()> {
     // Coverage by palette colour (covered, visible), and what the missed cubes have near them.
     let n_col = ec_sim_push::geometry::PALETTE.len();
     let mut by_colour = vec![(0usize, 0usize); n_col];
+    let mut shift_by_colour = vec![MeanOffset::default(); n_col];
     let (mut miss_transparent, mut miss_crowded) = (0usize, 0usize);
     let t0 = Instant::now();
     for idx in picks.chunks(32) {
@@ -754,6 +755,7 @@ pub fn dlp_eval(a: DlpEvalArgs) -> Result<()> {
                     && d <= 2.0 * a.radius
                 {
                     shift[rf.view].add(dy, dx);
+                    shift_by_colour[c].add(dy, dx);
                 }
             }
             for (k, &is_near) in near.iter().enumerate() {
@@ -807,9 +809,17 @@ pub fn dlp_eval(a: DlpEvalArgs) -> Result<()> {
         .iter()
         .zip(ec_sim_push::geometry::PALETTE_NAMES)
         .filter(|((_, n), _)| *n > 0)
-        .map(|((c, n), name)| format!("{name} {:.1}% of {n}", 100.0 * *c as f64 / *n as f64))
+        .zip(&shift_by_colour)
+        .map(|(((c, n), name), o)| {
+            let (dy, dx) = o.mean();
+            format!("{name} {:.1}% of {n} ({dy:+.2}, {dx:+.2})", 100.0 * *c as f64 / *n as f64)
+        })
         .collect();
-    println!("covered by colour: {}", colours.join(", "));
+    println!(
+        "covered by colour, with the mean offset (row, col) to the nearest particle within {} px: {}",
+        2.0 * a.radius,
+        colours.join(", ")
+    );
     println!(
         "anchor row offset by the centre's row within its {ps}-px patch (0..{ps}): {}",
         fmt(0)

@@ -56,7 +56,8 @@ pub struct Config {
     /// summed over particles and averaged over the batch, outside the warm-up. Nothing in
     /// the ELBO ties a particle's position to the middle of what it draws, so the particles
     /// sit wherever the prior's heat put them (about 1 px below the cubes' centres at 64 px);
-    /// this term makes the position the centre of the particle's own alpha.
+    /// this term makes the position the centre of the particle's own alpha. At 1 and 10 it
+    /// cost reconstruction and did not remove the colour-dependent offsets (ARCHITECTURE, DLP).
     #[serde(default)]
     pub centre_weight: f64,
     pub lr: f64,
@@ -166,8 +167,8 @@ impl Config {
     /// - networks about 4× narrower than the paper's (CPU time);
     /// - the appearance modules (features encoder, particle decoder, background encoder and
     ///   decoder) train with Adam lr 1e-3, eps 1e-8; the prior and the attribute encoder keep
-    ///   the original's 2e-4 / 1e-4. In 55 minutes this gave 27.6 dB and 75 % of visible cubes
-    ///   covered against 24.3 dB and 63 % with one group, whose decodes stay grey.
+    ///   the original's 2e-4 / 1e-4. In 55 minutes this gave 26.6 dB and 67 % of visible cubes
+    ///   covered (all held-out images, 3–6 cubes); with one group the decodes stay grey.
     pub fn cpu() -> Self {
         Self {
             image_size: 64,
