@@ -70,7 +70,7 @@ pub struct TrainDlpArgs {
     #[arg(long, value_delimiter = ',', num_args = 1..)]
     pub fast_modules: Option<Vec<String>>,
     /// Weight of the centring term (each decoded glimpse's alpha centroid pulled to the
-    /// glimpse centre; not in the original, 0 in the paper preset): see ARCHITECTURE, DLP.
+    /// glimpse centre; not in the original, 0 in both presets): see ARCHITECTURE, DLP.
     #[arg(long)]
     pub centre_weight: Option<f64>,
     /// Stop (with a checkpoint) after this many minutes of training; resume later.
@@ -86,7 +86,8 @@ pub struct TrainDlpArgs {
     pub checkpoint_every: usize,
     #[arg(long, default_value_t = 10)]
     pub log_every: usize,
-    /// Validation images per epoch (from the held-out episodes).
+    /// Validation images per epoch: a fixed random subset of the held-out images (all
+    /// datasets, both views), the same every epoch.
     #[arg(long, default_value_t = 512)]
     pub val_images: usize,
 }
@@ -202,10 +203,11 @@ pub fn train_dlp(a: TrainDlpArgs) -> Result<()> {
         }
         if !differ.is_empty() {
             bail!(
-                "{} was trained with another {}: give the flags it was trained with (or --config {}), or use another --out",
+                "{} was trained with another {}: give the flags it was trained with (its config is {}, which --config accepts; its seed {}), or use another --out",
                 ckpt.display(),
                 differ.join(", "),
-                a.out.join("config.json").display()
+                a.out.join("config.json").display(),
+                t.seed
             );
         }
         println!("resuming {} at epoch {} step {}", ckpt.display(), t.epoch, t.step);
@@ -279,7 +281,10 @@ pub fn train_dlp(a: TrainDlpArgs) -> Result<()> {
         step_ms.push(ts.elapsed().as_secs_f64() * 1e3);
         pb.set_position(trainer.step as u64);
         if trainer.step.is_multiple_of(a.log_every) {
-            writeln!(log, "{}", serde_json::to_string(&s)?)?;
+            // With the wall time since this process started (as the policy log).
+            let mut line = serde_json::to_value(s)?;
+            line["seconds"] = serde_json::json!(t0.elapsed().as_secs_f64());
+            writeln!(log, "{line}")?;
             let recent = &step_ms[step_ms.len().saturating_sub(20)..];
             let ms = recent.iter().sum::<f64>() / recent.len() as f64;
             let l = s.loss;
@@ -540,8 +545,8 @@ pub struct DlpEvalArgs {
     pub data: Vec<PathBuf>,
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
-    /// Held-out images to evaluate, spread evenly over the held-out set (which is ordered by
-    /// dataset); default all of them.
+    /// Held-out images to evaluate, a fixed random subset of the held-out set (which is
+    /// ordered by dataset); default all of them.
     #[arg(long)]
     pub images: Option<usize>,
     /// Distance in pixels within which a particle counts as on a cube.
@@ -648,7 +653,7 @@ pub fn dlp_eval(a: DlpEvalArgs) -> Result<()> {
     // col modulo the patch size, rounded): a keypoint mapping that is off by a stretch, not a
     // shift, shows as a slope here.
     let ps = cfg.patch_size;
-    // Squared error on the pixels within 3 px of a visible cube's centre, and elsewhere.
+    // Squared error on the pixels of the 7×7 boxes around visible cubes' centres, and elsewhere.
     let (mut se_near, mut se_far, mut n_near) = (0f64, 0f64, 0usize);
     let mut by_phase = vec![[MeanOffset::default(), MeanOffset::default()]; ps];
     // Coverage by palette colour (covered, visible), and what the missed cubes have near them.
@@ -738,15 +743,16 @@ pub fn dlp_eval(a: DlpEvalArgs) -> Result<()> {
                 let opaque = (b * m..(b + 1) * m).filter(|&j| on[j] > 0.5);
                 let hit = nearest(&mut opaque.map(|j| offset(&z, j)));
                 let d = hit.map_or(f32::INFINITY, |(dy, dx)| dy.hypot(dx));
-                let c = palette_index.unwrap_or(0).min(n_col - 1);
+                // In range: the colour lookup above errs otherwise.
+                let c = palette_index.unwrap_or(0);
                 by_colour[c].1 += 1;
                 if d <= a.radius {
                     covered += 1;
                     by_colour[c].0 += 1;
                 } else {
-                    let near = |(dy, dx): (f32, f32)| dy.hypot(dx) <= a.radius;
+                    let within = |(dy, dx): (f32, f32)| dy.hypot(dx) <= a.radius;
                     miss_transparent +=
-                        usize::from((b * m..(b + 1) * m).any(|j| near(offset(&z, j))));
+                        usize::from((b * m..(b + 1) * m).any(|j| within(offset(&z, j))));
                     miss_crowded += usize::from(centres.iter().enumerate().any(|(k, o)| {
                         k != j && o.is_some_and(|(y, x)| (y - row).hypot(x - col) <= 2.0 * a.radius)
                     }));
@@ -778,8 +784,10 @@ pub fn dlp_eval(a: DlpEvalArgs) -> Result<()> {
     for (v, ((s, c), p)) in shift.iter().zip(&centroid).zip(&prior_shift).enumerate() {
         let ((sy, sx), (cy, cx), (py, px)) = (s.mean(), c.mean(), p.mean());
         println!(
-            "view {v}: mean offset (row, col) from a cube's centre to its nearest visible particle within {} px: ({sy:+.2}, {sx:+.2}) px; to its nearest anchor (prior proposal): ({py:+.2}, {px:+.2}) px",
-            2.0 * a.radius
+            "view {v}: mean offset (row, col) from a cube's centre to its nearest opaque particle within {} px: ({sy:+.2}, {sx:+.2}) px over {} cubes; to its nearest anchor (prior proposal): ({py:+.2}, {px:+.2}) px over {}",
+            2.0 * a.radius,
+            s.n,
+            p.n
         );
         println!(
             "view {v}: mean offset (row, col) from a cube's projected centre to the centroid of its colour: ({cy:+.2}, {cx:+.2}) px"
@@ -794,29 +802,29 @@ pub fn dlp_eval(a: DlpEvalArgs) -> Result<()> {
     };
     let share = |v: f64, of: f64| 100.0 * v / of.max(1e-12);
     println!(
-        "squared error: {:.1}% on the {:.1}% of pixels within 3 px of a visible cube's centre, {:.1}% elsewhere",
+        "squared error: {:.1}% on the {:.1}% of pixels in the 7×7 boxes around visible cubes' centres, {:.1}% elsewhere",
         share(se_near, se_near + se_far),
         share(n_near as f64, (n * r * r) as f64),
         share(se_far, se_near + se_far)
     );
     let missed = cubes - covered;
     println!(
-        "missed cubes: {missed}; of them {miss_transparent} have a transparent particle (≤ 0.5) within {} px, {miss_crowded} another cube's centre within {} px",
+        "missed cubes: {missed}; of them (not exclusive) {miss_transparent} have a transparent particle (≤ 0.5) within {} px, {miss_crowded} another cube's centre within {} px",
         a.radius,
         2.0 * a.radius
     );
     let colours: Vec<String> = by_colour
         .iter()
         .zip(ec_sim_push::geometry::PALETTE_NAMES)
-        .filter(|((_, n), _)| *n > 0)
         .zip(&shift_by_colour)
+        .filter(|(((_, n), _), _)| *n > 0)
         .map(|(((c, n), name), o)| {
             let (dy, dx) = o.mean();
             format!("{name} {:.1}% of {n} ({dy:+.2}, {dx:+.2})", 100.0 * *c as f64 / *n as f64)
         })
         .collect();
     println!(
-        "covered by colour, with the mean offset (row, col) to the nearest particle within {} px: {}",
+        "covered by colour, with the mean offset (row, col) to the nearest opaque particle (transparency > 0.5) within {} px: {}",
         2.0 * a.radius,
         colours.join(", ")
     );

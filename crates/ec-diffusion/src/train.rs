@@ -269,7 +269,10 @@ impl Trainer {
         // The step travels with the weights too: an evaluation that reads only this file knows
         // which checkpoint it evaluated, and a load can tell a torn checkpoint (a crash between
         // the two renames) from a whole one.
-        map.insert(STEP_TENSOR.into(), Tensor::new(&[self.step as i64], &Device::Cpu)?);
+        map.insert(
+            STEP_TENSOR.into(),
+            ec_kernels::checkpoint::step_tensor(self.step, &Device::Cpu)?,
+        );
         let path = dir.join(TRAINER_TENSORS);
         let tmp = temp_path(&path);
         candle_core::safetensors::save(&map, &tmp)?;
@@ -308,20 +311,7 @@ impl Trainer {
         let tp = dir.join(TRAINER_TENSORS);
         let tensors = candle_core::safetensors::load(&tp, dev)
             .map_err(|e| candle_core::Error::msg(format!("{}: {e}", tp.display())))?;
-        if let Some(step) = step_of(&tensors) {
-            let step =
-                step.map_err(|e| candle_core::Error::msg(format!("{}: {e}", tp.display())))?;
-            if step != state.step {
-                candle_core::bail!(
-                    "{} holds the weights of step {step} but {} the state of step {}: the \
-                     checkpoint was torn by a crash between its two writes (resume from a copy, \
-                     or start another --out)",
-                    tp.display(),
-                    sp.display(),
-                    state.step
-                );
-            }
-        }
+        ec_kernels::checkpoint::check_not_torn(&tensors, &tp, &sp, state.step)?;
         let mut t = Self::new(state.train.clone(), varmap)?;
         let get = |key: String| {
             tensors.get(&key).cloned().ok_or_else(|| {
@@ -364,25 +354,11 @@ impl Trainer {
     }
 }
 
-/// The optimiser step of a checkpoint's weights, from its `step` tensor (`None` for
-/// checkpoints written before it existed).
-pub fn step_of(tensors: &HashMap<String, Tensor>) -> Option<std::result::Result<usize, String>> {
-    let t = tensors.get(STEP_TENSOR)?;
-    Some(
-        t.flatten_all()
-            .and_then(|t| t.to_vec1::<i64>())
-            .map_err(|e| format!("tensor '{STEP_TENSOR}': {e}"))
-            .and_then(|v| match v[..] {
-                [s] if s >= 0 => Ok(s as usize),
-                _ => Err(format!("tensor '{STEP_TENSOR}' must be one step ≥ 0, got {v:?}")),
-            }),
-    )
-}
+pub use ec_kernels::checkpoint::step_of;
 
 /// File names of a trainer checkpoint.
 pub const TRAINER_TENSORS: &str = "trainer.safetensors";
-/// The tensor of `trainer.safetensors` that holds the step (one i64).
-pub const STEP_TENSOR: &str = "step";
+pub use ec_kernels::checkpoint::STEP_TENSOR;
 pub const TRAINER_STATE: &str = "trainer.json";
 const TRAINER_FORMAT: &str = "ec-diffusion-trainer";
 

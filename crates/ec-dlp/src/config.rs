@@ -426,10 +426,12 @@ mod tests {
             fast_lr: None,
             fast_adam_eps: None,
             fast_modules: default_fast_modules(),
+            centre_weight: 0.0,
             ..Config::cpu()
         };
         let mut v = serde_json::to_value(&old).expect("json");
         let o = v.as_object_mut().expect("object");
+        o.remove("centre_weight");
         o.remove("warmup_steps");
         o.remove("noisy_steps");
         o.remove("fast_lr");

@@ -46,13 +46,18 @@ impl ImageSet {
         &self.pixels[i * n..(i + 1) * n]
     }
 
-    /// `n` image indices spread evenly over the set (all of it when `n` ≥ its size). The set
-    /// is ordered by dataset, so its first images are all from the first dataset: a subset for
-    /// validation or evaluation must be spread to see every dataset.
+    /// `n` image indices of a fixed random subset (seed 0), ascending; all of the set when `n`
+    /// ≥ its size. The set is ordered by dataset, episode, step and view, so its first images
+    /// are all of the first dataset, and a regular stride can land on one view only: a subset
+    /// for validation or evaluation is drawn instead, the same every time.
     pub fn spread(&self, n: usize) -> Vec<usize> {
-        let len = self.len();
-        let n = n.min(len);
-        (0..n).map(|k| k * len / n).collect()
+        let mut idx: Vec<usize> = (0..self.len()).collect();
+        if n < idx.len() {
+            idx.shuffle(&mut ChaCha8Rng::seed_from_u64(0));
+            idx.truncate(n);
+            idx.sort_unstable();
+        }
+        idx
     }
 
     fn image_len(&self) -> usize {
@@ -133,18 +138,29 @@ mod tests {
     use super::*;
 
     fn set(n: usize) -> ImageSet {
-        let refs = (0..n).map(|i| ImageRef { dataset: i / 10, episode: 0, step: i % 10, view: 0 });
+        // Four datasets of five steps × two views each, in the order load_splits gives.
+        let refs = (0..n).map(|i| ImageRef {
+            dataset: i / 10,
+            episode: 0,
+            step: (i % 10) / 2,
+            view: i % 2,
+        });
         ImageSet::from_pixels(2, vec![0; n * 12], refs.collect()).expect("sizes agree")
     }
 
     #[test]
-    fn spread_reaches_every_dataset_of_an_ordered_set() {
-        let s = set(40); // datasets 0..4, ten images each, in order
+    fn spread_reaches_every_dataset_and_view_of_an_ordered_set() {
+        let s = set(40);
+        // A stride of 2 would give view 0 only, and the first 8 images dataset 0 only.
         let idx = s.spread(8);
-        assert_eq!(idx, [0, 5, 10, 15, 20, 25, 30, 35]);
+        assert_eq!(idx.len(), 8);
+        assert!(idx.windows(2).all(|w| w[0] < w[1]), "ascending, distinct: {idx:?}");
         let datasets: std::collections::BTreeSet<usize> =
             idx.iter().map(|&i| s.refs[i].dataset).collect();
-        assert_eq!(datasets.len(), 4);
+        let views: std::collections::BTreeSet<usize> =
+            idx.iter().map(|&i| s.refs[i].view).collect();
+        assert!(datasets.len() >= 3 && views.len() == 2, "{idx:?}");
+        assert_eq!(s.spread(8), idx, "the same subset every time");
         assert_eq!(s.spread(100), (0..40).collect::<Vec<_>>(), "all of a smaller set");
         assert!(s.spread(0).is_empty());
     }

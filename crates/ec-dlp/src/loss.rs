@@ -101,8 +101,7 @@ pub fn centring(alpha: &Tensor) -> Result<Tensor> {
     let (b, m, _, s, s2) = alpha.dims5()?;
     let a = alpha.reshape((b * m, s, s2))?;
     let axis = |n: usize| -> Result<Tensor> {
-        let v: Vec<f32> = (0..n).map(|i| -1.0 + 2.0 * i as f32 / (n - 1).max(1) as f32).collect();
-        Tensor::from_vec(v, n, alpha.device())?.to_dtype(alpha.dtype())
+        Tensor::from_vec(crate::nn::unit_axis(n), n, alpha.device())?.to_dtype(alpha.dtype())
     };
     let mass = (a.sum((1, 2))? + 1e-6)?; // [B·M]
     let row = a.sum(2)?.broadcast_mul(&axis(s)?.unsqueeze(0)?)?.sum(1)?; // Σ α·u_row

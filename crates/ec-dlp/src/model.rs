@@ -346,8 +346,7 @@ impl Dlp {
         let hm = self.prior.forward(&patches)?; // [B·P², 1, h, h]
         let h = hm.dim(3)?;
         let prob = candle_nn::ops::softmax(&hm.reshape((b * p * p, h * h))?, D::Minus1)?;
-        let axis: Vec<f32> =
-            (0..h).map(|i| -1.0 + 2.0 * i as f32 / (h - 1).max(1) as f32).collect();
+        let axis = crate::nn::unit_axis(h);
         let dev = x.device();
         let ys = Tensor::from_vec(
             axis.iter().flat_map(|&v| vec![v; h]).collect::<Vec<_>>(),

@@ -312,6 +312,12 @@ impl Mlp {
     }
 }
 
+/// `n` align-corners coordinates from −1 (the first pixel centre) to +1 (the last), as
+/// `torch.linspace(-1, 1, n)`; `[−1]` for `n` = 1.
+pub fn unit_axis(n: usize) -> Vec<f32> {
+    (0..n).map(|i| -1.0 + 2.0 * i as f32 / (n - 1).max(1) as f32).collect()
+}
+
 /// Standard normal values from `rng` (Box–Muller), as a tensor shaped like `like`.
 pub fn randn_like(like: &Tensor, rng: &mut impl Rng) -> Result<Tensor> {
     let n = like.elem_count();

@@ -30,8 +30,6 @@ pub const MODEL_TENSORS: &str = "model.safetensors";
 pub const MODEL_META: &str = "dlp.json";
 pub const TRAINER_TENSORS: &str = "trainer.safetensors";
 pub const TRAINER_STATE: &str = "trainer.json";
-/// The optimiser step inside `trainer.safetensors` (one i64).
-const STEP_TENSOR: &str = "step";
 const MODEL_FORMAT: &str = "ec-dlp-model";
 const TRAINER_FORMAT: &str = "ec-dlp-trainer";
 const VERSION: u32 = 1;
@@ -283,7 +281,8 @@ impl Trainer {
         self.step_in_epoch = 0;
     }
 
-    /// Validation ELBO (normal phase, posterior means) and PSNR over `set`, in batches.
+    /// Validation ELBO (normal phase, posterior means) and PSNR over up to `max_images` images
+    /// of `set` (a fixed subset, [`ImageSet::spread`]), in batches.
     pub fn validate(
         &self,
         model: &Dlp,
@@ -291,7 +290,7 @@ impl Trainer {
         max_images: usize,
         dev: &Device,
     ) -> Result<ValLog> {
-        // Spread over the set, which is ordered by dataset.
+        // A fixed subset over the whole set, which is ordered by dataset.
         let picks = set.spread(max_images);
         let (mut loss, mut rec, mut se, mut count) = (0f64, 0f64, 0f64, 0usize);
         for idx in picks.chunks(self.cfg.batch) {
@@ -315,7 +314,7 @@ impl Trainer {
         })
     }
 
-    /// Writes `dir/trainer.safetensors` (weights, Adam moments) and `dir/trainer.json`
+    /// Writes `dir/trainer.safetensors` (weights, Adam moments, the step) and `dir/trainer.json`
     /// (format, version, step, epoch, RNG, config), each atomically, plus the model files.
     pub fn save(&self, dir: &Path) -> Result<()> {
         std::fs::create_dir_all(dir).map_err(|e| err(dir, e))?;
@@ -328,7 +327,10 @@ impl Trainer {
         // The step, so that a load can tell these tensors from another step's trainer.json
         // (a crash between the two renames).
         let dev = self.vars.first().map_or(Device::Cpu, |v| v.device().clone());
-        map.insert(STEP_TENSOR.into(), Tensor::new(&[self.step as i64], &dev)?);
+        map.insert(
+            ec_kernels::checkpoint::STEP_TENSOR.into(),
+            ec_kernels::checkpoint::step_tensor(self.step, &dev)?,
+        );
         let path = dir.join(TRAINER_TENSORS);
         let tmp = temp_path(&path);
         candle_core::safetensors::save(&map, &tmp)?;
@@ -368,20 +370,8 @@ impl Trainer {
         let (vm, model) = new_model(&st.config, 0, dev)?;
         let tp = dir.join(TRAINER_TENSORS);
         let tensors = candle_core::safetensors::load(&tp, dev).map_err(|e| err(&tp, e))?;
-        // Absent in checkpoints written before the step was saved with the tensors.
-        if let Some(s) = tensors.get(STEP_TENSOR) {
-            let s = s.to_vec1::<i64>().map_err(|e| err(&tp, format!("'{STEP_TENSOR}': {e}")))?;
-            if s != [st.step as i64] {
-                return Err(err(
-                    &tp,
-                    format!(
-                        "holds step {s:?}, {} step {}: a torn checkpoint (a crash between the two writes); restore a copy or start a new run",
-                        sp.display(),
-                        st.step
-                    ),
-                ));
-            }
-        }
+        // Tensors of another step than trainer.json's: a torn checkpoint.
+        ec_kernels::checkpoint::check_not_torn(&tensors, &tp, &sp, st.step)?;
         assign(&vm, &tensors, "model.", &tp)?;
         let mut t = Self::new(&st.config, &vm, st.seed)?;
         for k in 0..t.names.len() {
@@ -652,7 +642,12 @@ mod tests {
         std::fs::copy(old.path().join(TRAINER_STATE), new.path().join(TRAINER_STATE))
             .map_err(candle_core::Error::wrap)?;
         let e = Trainer::load(new.path(), &dev).err().expect("refused").to_string();
-        assert!(e.contains("torn checkpoint") && e.contains(TRAINER_TENSORS), "{e}");
+        assert!(e.contains("torn") && e.contains(TRAINER_TENSORS), "{e}");
+        // A checkpoint from before the step was saved with the tensors still loads.
+        let mut tensors = candle_core::safetensors::load(old.path().join(TRAINER_TENSORS), &dev)?;
+        tensors.remove(ec_kernels::checkpoint::STEP_TENSOR);
+        candle_core::safetensors::save(&tensors, old.path().join(TRAINER_TENSORS))?;
+        assert_eq!(Trainer::load(old.path(), &dev)?.0.step, 0);
         Ok(())
     }
 

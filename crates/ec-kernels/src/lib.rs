@@ -16,6 +16,7 @@
 mod adam;
 mod alloc;
 mod attention;
+pub mod checkpoint;
 mod conv;
 mod cpu;
 mod group_norm;
