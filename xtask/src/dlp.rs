@@ -660,6 +660,11 @@ pub fn dlp_eval(a: DlpEvalArgs) -> Result<()> {
     let n_col = ec_sim_push::geometry::PALETTE.len();
     let mut by_colour = vec![(0usize, 0usize); n_col];
     let mut shift_by_colour = vec![MeanOffset::default(); n_col];
+    // The same from the centroid of that particle's decoded alpha (where it draws), per colour.
+    let mut drawn_by_colour = shift_by_colour.clone();
+    let mut covered_drawn = 0usize;
+    let s_g = cfg.glimpse_size;
+    let axis = ec_dlp::nn::unit_axis(s_g);
     let (mut miss_transparent, mut miss_crowded) = (0usize, 0usize);
     let t0 = Instant::now();
     for idx in picks.chunks(32) {
@@ -681,6 +686,19 @@ pub fn dlp_eval(a: DlpEvalArgs) -> Result<()> {
         let z = o.z.flatten_all()?.to_vec1::<f32>()?;
         let on = o.obj_on.flatten_all()?.to_vec1::<f32>()?;
         let kp_p = o.kp_p.flatten_all()?.to_vec1::<f32>()?;
+        let alpha = o.dec_alpha.flatten_all()?.to_vec1::<f32>()?; // [B·M·S·S]
+        let scale = candle_nn::ops::sigmoid(&o.z_scale)?.flatten_all()?.to_vec1::<f32>()?;
+        // Pixel offset of particle j's alpha centroid from its glimpse centre, (row, col).
+        let drawn = |j: usize| {
+            let g = &alpha[j * s_g * s_g..(j + 1) * s_g * s_g];
+            let (mut sy, mut sx, mut mass) = (0f32, 0f32, 0f32);
+            for (k, &v) in g.iter().enumerate() {
+                (sy, sx, mass) = (sy + v * axis[k / s_g], sx + v * axis[k % s_g], mass + v);
+            }
+            let half = (r - 1) as f32 / 2.0;
+            let mass = mass.max(1e-6);
+            (sy / mass * scale[2 * j] * half, sx / mass * scale[2 * j + 1] * half)
+        };
         for (b, &i) in idx.iter().enumerate() {
             let rf = val.refs[i];
             let ds = &datasets[rf.dataset];
@@ -740,8 +758,23 @@ pub fn dlp_eval(a: DlpEvalArgs) -> Result<()> {
                     by_phase[phase(row)][0].add(dy, 0.0);
                     by_phase[phase(col)][1].add(dx, 0.0);
                 }
-                let opaque = (b * m..(b + 1) * m).filter(|&j| on[j] > 0.5);
-                let hit = nearest(&mut opaque.map(|j| offset(&z, j)));
+                let dist = |j: usize| {
+                    let (dy, dx) = offset(&z, j);
+                    dy.hypot(dx)
+                };
+                let best = (b * m..(b + 1) * m)
+                    .filter(|&j| on[j] > 0.5)
+                    .min_by(|&p, &q| dist(p).total_cmp(&dist(q)));
+                let hit = best.map(|j| offset(&z, j));
+                // Coverage if each particle stood at the centroid of its decoded alpha.
+                let drawn_d = (b * m..(b + 1) * m)
+                    .filter(|&j| on[j] > 0.5)
+                    .map(|j| {
+                        let ((dy, dx), (ay, ax)) = (offset(&z, j), drawn(j));
+                        (dy + ay).hypot(dx + ax)
+                    })
+                    .fold(f32::INFINITY, f32::min);
+                covered_drawn += usize::from(drawn_d <= a.radius);
                 let d = hit.map_or(f32::INFINITY, |(dy, dx)| dy.hypot(dx));
                 // In range: the colour lookup above errs otherwise.
                 let c = palette_index.unwrap_or(0);
@@ -762,6 +795,10 @@ pub fn dlp_eval(a: DlpEvalArgs) -> Result<()> {
                 {
                     shift[rf.view].add(dy, dx);
                     shift_by_colour[c].add(dy, dx);
+                    if let Some(j) = best {
+                        let (ay, ax) = drawn(j);
+                        drawn_by_colour[c].add(dy + ay, dx + ax);
+                    }
                 }
             }
             for (k, &is_near) in near.iter().enumerate() {
@@ -827,6 +864,25 @@ pub fn dlp_eval(a: DlpEvalArgs) -> Result<()> {
         "covered by colour, with the mean offset (row, col) to the nearest opaque particle (transparency > 0.5) within {} px: {}",
         2.0 * a.radius,
         colours.join(", ")
+    );
+    let drawn: Vec<String> = by_colour
+        .iter()
+        .zip(ec_sim_push::geometry::PALETTE_NAMES)
+        .zip(&drawn_by_colour)
+        .filter(|(((_, n), _), _)| *n > 0)
+        .map(|((_, name), o)| {
+            let (dy, dx) = o.mean();
+            format!("{name} ({dy:+.2}, {dx:+.2})")
+        })
+        .collect();
+    println!(
+        "by colour, the mean offset (row, col) to the centroid of that particle's decoded alpha: {}",
+        drawn.join(", ")
+    );
+    println!(
+        "a diagnostic, not the measure: with every particle at the centroid of its decoded alpha, {covered_drawn}/{cubes} = {:.1}% of visible cubes would have one within {} px",
+        100.0 * covered_drawn as f64 / cubes.max(1) as f64,
+        a.radius
     );
     println!(
         "anchor row offset by the centre's row within its {ps}-px patch (0..{ps}): {}",
