@@ -73,6 +73,11 @@ pub struct TrainDlpArgs {
     /// glimpse centre; not in the original, 0 in both presets): see ARCHITECTURE, DLP.
     #[arg(long)]
     pub centre_weight: Option<f64>,
+    /// Weight of the position pull (each particle's position pulled towards the centroid of
+    /// its decoded alpha; only the position modules move; not in the original, 0 in both
+    /// presets, untried in a full run): see ARCHITECTURE, DLP.
+    #[arg(long)]
+    pub pull_weight: Option<f64>,
     /// Stop (with a checkpoint) after this many minutes of training; resume later.
     #[arg(long)]
     pub max_minutes: Option<f64>,
@@ -119,6 +124,7 @@ impl TrainDlpArgs {
             cfg.fast_modules = m.clone();
         }
         cfg.centre_weight = self.centre_weight.unwrap_or(cfg.centre_weight);
+        cfg.pull_weight = self.pull_weight.unwrap_or(cfg.pull_weight);
     }
 }
 

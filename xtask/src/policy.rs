@@ -749,6 +749,7 @@ mod tests {
             fast_adam_eps: None,
             fast_modules: None,
             centre_weight: None,
+            pull_weight: None,
             out: dlp_dir.clone(),
             seed: 0,
             checkpoint_every: 100,

@@ -60,6 +60,12 @@ pub struct Config {
     /// cost reconstruction and did not remove the colour-dependent offsets (ARCHITECTURE, DLP).
     #[serde(default)]
     pub centre_weight: f64,
+    /// Weight of the position pull (not in the original, 0 there): each particle's position
+    /// is pulled towards the centroid of its decoded alpha (where it draws), with the target
+    /// detached so that only the position modules move ([`crate::loss::position_pull`]),
+    /// outside the warm-up. Untried in a full run so far (ARCHITECTURE, DLP).
+    #[serde(default)]
+    pub pull_weight: f64,
     pub lr: f64,
     pub adam_eps: f64,
     /// A second Adam parameter group: the modules named in `fast_modules` (top-level names:
@@ -137,6 +143,7 @@ impl Config {
             beta_rec: 1.0,
             kl_balance: 0.001,
             centre_weight: 0.0,
+            pull_weight: 0.0,
             lr: 2e-4,
             adam_eps: 1e-4,
             fast_lr: None,
@@ -249,11 +256,11 @@ impl Config {
     pub fn validate(&self) -> Result<(), String> {
         let pow2 = |v: usize| v.is_power_of_two();
         let err = |m: String| Err(m);
-        if !(self.centre_weight >= 0.0 && self.centre_weight.is_finite()) {
-            return err(format!(
-                "centre_weight must be finite and ≥ 0, got {}",
-                self.centre_weight
-            ));
+        for (name, w) in [("centre_weight", self.centre_weight), ("pull_weight", self.pull_weight)]
+        {
+            if !(w >= 0.0 && w.is_finite()) {
+                return err(format!("{name} must be finite and ≥ 0, got {w}"));
+            }
         }
         if self.image_size < 16 || !pow2(self.image_size) {
             return err(format!("image_size must be a power of two ≥ 16, got {}", self.image_size));
@@ -427,11 +434,13 @@ mod tests {
             fast_adam_eps: None,
             fast_modules: default_fast_modules(),
             centre_weight: 0.0,
+            pull_weight: 0.0,
             ..Config::cpu()
         };
         let mut v = serde_json::to_value(&old).expect("json");
         let o = v.as_object_mut().expect("object");
         o.remove("centre_weight");
+        o.remove("pull_weight");
         o.remove("warmup_steps");
         o.remove("noisy_steps");
         o.remove("fast_lr");

@@ -19,6 +19,8 @@ pub struct Loss {
     pub bg: Tensor,
     /// The centring term (unweighted; zero in the warm-up).
     pub centre: Tensor,
+    /// The position pull (unweighted; zero in the warm-up).
+    pub pull: Tensor,
 }
 
 /// The loss terms as numbers (the JSONL log).
@@ -36,6 +38,9 @@ pub struct LossValues {
     /// Absent in logs written before the centring term.
     #[serde(default)]
     pub centre: f32,
+    /// Absent in logs written before the position pull.
+    #[serde(default)]
+    pub pull: f32,
 }
 
 impl Loss {
@@ -52,6 +57,7 @@ impl Loss {
             features: v(&self.features)?,
             bg: v(&self.bg)?,
             centre: v(&self.centre)?,
+            pull: v(&self.pull)?,
         })
     }
 }
@@ -69,6 +75,7 @@ impl LossValues {
         self.features += w * o.features;
         self.bg += w * o.bg;
         self.centre += w * o.centre;
+        self.pull += w * o.pull;
     }
 }
 
@@ -91,13 +98,12 @@ pub fn chamfer_kl(mu: &Tensor, kp: &Tensor, sigma: f64) -> Result<Tensor> {
     (fwd + rev)? / b as f64
 }
 
-/// Σ over glimpses of the squared offset of the alpha centroid from the glimpse centre,
-/// in glimpse coordinates (−1 at the first pixel centre, +1 at the last), averaged over the
-/// batch.
+/// The centroid (row, col) of each decoded glimpse's alpha, in glimpse coordinates (−1 at the
+/// first pixel centre, +1 at the last).
 ///
 /// # Shapes
-/// `alpha` `[B, M, 1, S, S]` → scalar
-pub fn centring(alpha: &Tensor) -> Result<Tensor> {
+/// `alpha` `[B, M, 1, S, S]` → `[B, M, 2]`
+pub fn alpha_centroid(alpha: &Tensor) -> Result<Tensor> {
     let (b, m, _, s, s2) = alpha.dims5()?;
     let a = alpha.reshape((b * m, s, s2))?;
     let axis = |n: usize| -> Result<Tensor> {
@@ -106,8 +112,28 @@ pub fn centring(alpha: &Tensor) -> Result<Tensor> {
     let mass = (a.sum((1, 2))? + 1e-6)?; // [B·M]
     let row = a.sum(2)?.broadcast_mul(&axis(s)?.unsqueeze(0)?)?.sum(1)?; // Σ α·u_row
     let col = a.sum(1)?.broadcast_mul(&axis(s2)?.unsqueeze(0)?)?.sum(1)?;
-    let c2 = ((row / &mass)?.sqr()? + (col / &mass)?.sqr()?)?;
-    c2.sum_all()? / b as f64
+    Tensor::stack(&[(row / &mass)?, (col / &mass)?], 1)?.reshape((b, m, 2))
+}
+
+/// Σ over glimpses of the squared offset of the alpha centroid from the glimpse centre
+/// ([`alpha_centroid`]), averaged over the batch.
+///
+/// # Shapes
+/// `alpha` `[B, M, 1, S, S]` → scalar
+pub fn centring(alpha: &Tensor) -> Result<Tensor> {
+    let b = alpha.dim(0)?;
+    alpha_centroid(alpha)?.sqr()?.sum_all()? / b as f64
+}
+
+/// Σ over particles of ‖z − sg(z + c·s)‖², averaged over the batch: pulls each position `z`
+/// (`[B, M, 2]`, image units) towards where the particle draws, the centroid `c` of its alpha
+/// (`[B, M, 2]`, glimpse units) scaled by its glimpse size `s` (`[B, M, 2]`, fraction of the
+/// image side; a glimpse spans z ± s). The target is detached, so the gradient reaches the
+/// positions alone: −2·c·s per particle. The value is Σ ‖c·s‖² / B.
+pub fn position_pull(z: &Tensor, centroid: &Tensor, scale: &Tensor) -> Result<Tensor> {
+    let b = z.dim(0)?;
+    let target = (z + (centroid * scale)?)?.detach();
+    (z - target)?.sqr()?.sum_all()? / b as f64
 }
 
 /// The ELBO of one forward pass on images `x` `[B, 3, H, W]`.
@@ -132,14 +158,20 @@ pub fn elbo(cfg: &Config, x: &Tensor, o: &Output, phase: Phase) -> Result<Loss> 
     let kl = (((((&chamfer + &offset)? + &depth)? + &scale)? + &obj_on)?
         + ((&features + &bg)? * cfg.kl_balance)?)?;
     let mut total = ((&rec * cfg.beta_rec)? + (kl * cfg.beta_kl)?)?;
-    let centre = if phase.warmup || cfg.centre_weight == 0.0 {
-        rec.zeros_like()?
-    } else {
-        let c = centring(&o.dec_alpha)?;
-        total = (total + (&c * cfg.centre_weight)?)?;
-        c
-    };
-    Ok(Loss { total, rec, chamfer, offset, scale, depth, obj_on, features, bg, centre })
+    let (mut centre, mut pull) = (rec.zeros_like()?, rec.zeros_like()?);
+    if !phase.warmup && (cfg.centre_weight != 0.0 || cfg.pull_weight != 0.0) {
+        let c = alpha_centroid(&o.dec_alpha)?;
+        if cfg.centre_weight != 0.0 {
+            centre = (c.sqr()?.sum_all()? / b)?;
+            total = (total + (&centre * cfg.centre_weight)?)?;
+        }
+        if cfg.pull_weight != 0.0 {
+            let s = candle_nn::ops::sigmoid(&o.z_scale)?;
+            pull = position_pull(&o.z, &c.detach(), &s.detach())?;
+            total = (total + (&pull * cfg.pull_weight)?)?;
+        }
+    }
+    Ok(Loss { total, rec, chamfer, offset, scale, depth, obj_on, features, bg, centre, pull })
 }
 
 /// PSNR in dB of a reconstruction against images in [0, 1].
@@ -187,6 +219,25 @@ mod tests {
         let alpha = Tensor::from_vec(a, (2, 2, 1, 5, 5), &dev)?;
         let v = centring(&alpha)?.to_scalar::<f32>()?;
         assert!((v - (0.5 + 0.25) / 2.0).abs() < 1e-5, "{v}");
+        Ok(())
+    }
+
+    #[test]
+    fn the_position_pull_moves_positions_alone_towards_the_drawing() -> Result<()> {
+        let dev = Device::Cpu;
+        let z = candle_core::Var::new(&[[[0.1f32, -0.2], [0.3, 0.0]]], &dev)?;
+        let c = candle_core::Var::new(&[[[0.5f32, -0.25], [0.0, 1.0]]], &dev)?;
+        let s = Tensor::new(&[[[0.2f32, 0.2], [0.1, 0.4]]], &dev)?;
+        let pull = position_pull(z.as_tensor(), &c.as_tensor().detach(), &s)?;
+        // Σ ‖c·s‖² = 0.1² + 0.05² + 0 + 0.4².
+        let v = pull.to_scalar::<f32>()?;
+        assert!((v - (0.01 + 0.0025 + 0.16)).abs() < 1e-6, "{v}");
+        let g = pull.backward()?;
+        let gz =
+            g.get(z.as_tensor()).expect("z gets a gradient").flatten_all()?.to_vec1::<f32>()?;
+        let want = [-0.2f32, 0.1, 0.0, -0.8]; // −2·c·s
+        assert!(gz.iter().zip(want).all(|(a, b)| (a - b).abs() < 1e-6), "{gz:?}");
+        assert!(g.get(c.as_tensor()).is_none(), "the drawing gets no gradient");
         Ok(())
     }
 
