@@ -669,8 +669,6 @@ pub fn dlp_eval(a: DlpEvalArgs) -> Result<()> {
     // The same from the centroid of that particle's decoded alpha (where it draws), per colour.
     let mut drawn_by_colour = shift_by_colour.clone();
     let mut covered_drawn = 0usize;
-    let s_g = cfg.glimpse_size;
-    let axis = ec_dlp::nn::unit_axis(s_g);
     let (mut miss_transparent, mut miss_crowded) = (0usize, 0usize);
     let t0 = Instant::now();
     for idx in picks.chunks(32) {
@@ -692,19 +690,13 @@ pub fn dlp_eval(a: DlpEvalArgs) -> Result<()> {
         let z = o.z.flatten_all()?.to_vec1::<f32>()?;
         let on = o.obj_on.flatten_all()?.to_vec1::<f32>()?;
         let kp_p = o.kp_p.flatten_all()?.to_vec1::<f32>()?;
-        let alpha = o.dec_alpha.flatten_all()?.to_vec1::<f32>()?; // [B·M·S·S]
-        let scale = candle_nn::ops::sigmoid(&o.z_scale)?.flatten_all()?.to_vec1::<f32>()?;
-        // Pixel offset of particle j's alpha centroid from its glimpse centre, (row, col).
-        let drawn = |j: usize| {
-            let g = &alpha[j * s_g * s_g..(j + 1) * s_g * s_g];
-            let (mut sy, mut sx, mut mass) = (0f32, 0f32, 0f32);
-            for (k, &v) in g.iter().enumerate() {
-                (sy, sx, mass) = (sy + v * axis[k / s_g], sx + v * axis[k % s_g], mass + v);
-            }
-            let half = (r - 1) as f32 / 2.0;
-            let mass = mass.max(1e-6);
-            (sy / mass * scale[2 * j] * half, sx / mass * scale[2 * j + 1] * half)
-        };
+        // Pixel offset of particle j's alpha centroid from its glimpse centre, (row, col): the
+        // centroid in glimpse units times the glimpse's half side in pixels.
+        let half_side = (candle_nn::ops::sigmoid(&o.z_scale)? * ((r - 1) as f64 / 2.0))?;
+        let drawn_px = (ec_dlp::loss::alpha_centroid(&o.dec_alpha)? * half_side)?
+            .flatten_all()?
+            .to_vec1::<f32>()?; // [B·M·2]
+        let drawn = |j: usize| (drawn_px[2 * j], drawn_px[2 * j + 1]);
         for (b, &i) in idx.iter().enumerate() {
             let rf = val.refs[i];
             let ds = &datasets[rf.dataset];

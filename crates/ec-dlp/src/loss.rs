@@ -115,14 +115,14 @@ pub fn alpha_centroid(alpha: &Tensor) -> Result<Tensor> {
     Tensor::stack(&[(row / &mass)?, (col / &mass)?], 1)?.reshape((b, m, 2))
 }
 
-/// Σ over glimpses of the squared offset of the alpha centroid from the glimpse centre
-/// ([`alpha_centroid`]), averaged over the batch.
+/// Σ over glimpses of the squared offset of the alpha centroid ([`alpha_centroid`]) from the
+/// glimpse centre, averaged over the batch.
 ///
 /// # Shapes
-/// `alpha` `[B, M, 1, S, S]` → scalar
-pub fn centring(alpha: &Tensor) -> Result<Tensor> {
-    let b = alpha.dim(0)?;
-    alpha_centroid(alpha)?.sqr()?.sum_all()? / b as f64
+/// `centroid` `[B, M, 2]` → scalar
+pub fn centring(centroid: &Tensor) -> Result<Tensor> {
+    let b = centroid.dim(0)?;
+    centroid.sqr()?.sum_all()? / b as f64
 }
 
 /// Σ over particles of ‖z − sg(z + c·s)‖², averaged over the batch: pulls each position `z`
@@ -162,7 +162,7 @@ pub fn elbo(cfg: &Config, x: &Tensor, o: &Output, phase: Phase) -> Result<Loss> 
     if !phase.warmup && (cfg.centre_weight != 0.0 || cfg.pull_weight != 0.0) {
         let c = alpha_centroid(&o.dec_alpha)?;
         if cfg.centre_weight != 0.0 {
-            centre = (c.sqr()?.sum_all()? / b)?;
+            centre = centring(&c)?;
             total = (total + (&centre * cfg.centre_weight)?)?;
         }
         if cfg.pull_weight != 0.0 {
@@ -217,7 +217,7 @@ mod tests {
         a[3 * 25 + 14] = 3.0;
         a[3 * 25 + 10] = 1.0;
         let alpha = Tensor::from_vec(a, (2, 2, 1, 5, 5), &dev)?;
-        let v = centring(&alpha)?.to_scalar::<f32>()?;
+        let v = centring(&alpha_centroid(&alpha)?)?.to_scalar::<f32>()?;
         assert!((v - (0.5 + 0.25) / 2.0).abs() < 1e-5, "{v}");
         Ok(())
     }

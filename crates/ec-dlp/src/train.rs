@@ -3,8 +3,7 @@
 //! as in the cpu preset, where the logged `lr` is the first group's), StepLR 0.95 per epoch,
 //! drop-last shuffled batches, warm-up and noisy epochs; checkpoints that resume exactly
 //! (weights, Adam moments, RNG, position in the epoch, config), written atomically and
-//! validated on load. The Adam follows `ec_diffusion::train` (copied: the two crates share no
-//! dependency).
+//! validated on load. The Adam step is `ec_kernels::adam_step`, as in `ec_diffusion::train`.
 //!
 //! Parameters are handled in name order, so updates and checkpoints do not depend on hash-map
 //! iteration order.
