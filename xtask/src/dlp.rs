@@ -78,6 +78,15 @@ pub struct TrainDlpArgs {
     /// presets, untried in a full run): see ARCHITECTURE, DLP.
     #[arg(long)]
     pub pull_weight: Option<f64>,
+    /// Paste each decoded glimpse with the centroid of its alpha on the particle's position,
+    /// so that a position is the centre of what its particle draws (not in the original):
+    /// see ARCHITECTURE, DLP.
+    #[arg(long)]
+    pub centroid_paste: bool,
+    /// Weight of the alpha area (every decoded glimpse's alpha times its transparency, summed;
+    /// not in the original, 0 in both presets): see ARCHITECTURE, DLP.
+    #[arg(long)]
+    pub area_weight: Option<f64>,
     /// Stop (with a checkpoint) after this many minutes of training; resume later.
     #[arg(long)]
     pub max_minutes: Option<f64>,
@@ -125,6 +134,8 @@ impl TrainDlpArgs {
         }
         cfg.centre_weight = self.centre_weight.unwrap_or(cfg.centre_weight);
         cfg.pull_weight = self.pull_weight.unwrap_or(cfg.pull_weight);
+        cfg.centroid_paste |= self.centroid_paste;
+        cfg.area_weight = self.area_weight.unwrap_or(cfg.area_weight);
     }
 }
 
@@ -690,12 +701,17 @@ pub fn dlp_eval(a: DlpEvalArgs) -> Result<()> {
         let z = o.z.flatten_all()?.to_vec1::<f32>()?;
         let on = o.obj_on.flatten_all()?.to_vec1::<f32>()?;
         let kp_p = o.kp_p.flatten_all()?.to_vec1::<f32>()?;
-        // Pixel offset of particle j's alpha centroid from its glimpse centre, (row, col): the
-        // centroid in glimpse units times the glimpse's half side in pixels.
+        // Pixel offset of particle j's alpha centroid from its position, (row, col): the
+        // centroid in glimpse units times the glimpse's half side in pixels (zero when the
+        // glimpses are pasted centroid on position).
         let half_side = (candle_nn::ops::sigmoid(&o.z_scale)? * ((r - 1) as f64 / 2.0))?;
-        let drawn_px = (ec_dlp::loss::alpha_centroid(&o.dec_alpha)? * half_side)?
-            .flatten_all()?
-            .to_vec1::<f32>()?; // [B·M·2]
+        let drawn_px = if cfg.centroid_paste {
+            vec![0f32; o.z.elem_count()]
+        } else {
+            (ec_dlp::loss::alpha_centroid(&o.dec_alpha)? * half_side)?
+                .flatten_all()?
+                .to_vec1::<f32>()? // [B·M·2]
+        };
         let drawn = |j: usize| (drawn_px[2 * j], drawn_px[2 * j + 1]);
         for (b, &i) in idx.iter().enumerate() {
             let rf = val.refs[i];

@@ -750,6 +750,8 @@ mod tests {
             fast_modules: None,
             centre_weight: None,
             pull_weight: None,
+            centroid_paste: false,
+            area_weight: None,
             out: dlp_dir.clone(),
             seed: 0,
             checkpoint_every: 100,

@@ -66,6 +66,20 @@ pub struct Config {
     /// outside the warm-up. Untried in a full run so far (ARCHITECTURE, DLP).
     #[serde(default)]
     pub pull_weight: f64,
+    /// Paste each decoded glimpse so that the centroid of its alpha lands on the particle's
+    /// position (not in the original, false there): the glimpse is pasted at `z − c·s`, with
+    /// `c` its alpha centroid in glimpse units ([`crate::loss::alpha_centroid`]) and `s` its
+    /// size, so a position is by construction the centre of what its particle draws. In the
+    /// original the decoder may draw anywhere inside the glimpse, and at 64 px the positions
+    /// sit 1–2 px beside the cubes they draw (ARCHITECTURE, DLP).
+    #[serde(default)]
+    pub centroid_paste: bool,
+    /// Weight of the alpha area (not in the original, 0 there): the sum of every decoded
+    /// glimpse's alpha times its transparency ([`crate::loss::alpha_area`]), outside the
+    /// warm-up. Alpha that paints the table's own colour costs nothing in the
+    /// reconstruction; this makes it cost, so that what a particle paints is what it shows.
+    #[serde(default)]
+    pub area_weight: f64,
     pub lr: f64,
     pub adam_eps: f64,
     /// A second Adam parameter group: the modules named in `fast_modules` (top-level names:
@@ -144,6 +158,8 @@ impl Config {
             kl_balance: 0.001,
             centre_weight: 0.0,
             pull_weight: 0.0,
+            centroid_paste: false,
+            area_weight: 0.0,
             lr: 2e-4,
             adam_eps: 1e-4,
             fast_lr: None,
@@ -256,8 +272,11 @@ impl Config {
     pub fn validate(&self) -> Result<(), String> {
         let pow2 = |v: usize| v.is_power_of_two();
         let err = |m: String| Err(m);
-        for (name, w) in [("centre_weight", self.centre_weight), ("pull_weight", self.pull_weight)]
-        {
+        for (name, w) in [
+            ("centre_weight", self.centre_weight),
+            ("pull_weight", self.pull_weight),
+            ("area_weight", self.area_weight),
+        ] {
             if !(w >= 0.0 && w.is_finite()) {
                 return err(format!("{name} must be finite and ≥ 0, got {w}"));
             }
@@ -435,12 +454,16 @@ mod tests {
             fast_modules: default_fast_modules(),
             centre_weight: 0.0,
             pull_weight: 0.0,
+            centroid_paste: false,
+            area_weight: 0.0,
             ..Config::cpu()
         };
         let mut v = serde_json::to_value(&old).expect("json");
         let o = v.as_object_mut().expect("object");
         o.remove("centre_weight");
         o.remove("pull_weight");
+        o.remove("centroid_paste");
+        o.remove("area_weight");
         o.remove("warmup_steps");
         o.remove("noisy_steps");
         o.remove("fast_lr");

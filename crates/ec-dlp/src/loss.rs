@@ -21,6 +21,8 @@ pub struct Loss {
     pub centre: Tensor,
     /// The position pull (unweighted; zero in the warm-up).
     pub pull: Tensor,
+    /// The alpha area (unweighted; zero in the warm-up).
+    pub area: Tensor,
 }
 
 /// The loss terms as numbers (the JSONL log).
@@ -41,6 +43,9 @@ pub struct LossValues {
     /// Absent in logs written before the position pull.
     #[serde(default)]
     pub pull: f32,
+    /// Absent in logs written before the alpha area.
+    #[serde(default)]
+    pub area: f32,
 }
 
 impl Loss {
@@ -58,6 +63,7 @@ impl Loss {
             bg: v(&self.bg)?,
             centre: v(&self.centre)?,
             pull: v(&self.pull)?,
+            area: v(&self.area)?,
         })
     }
 }
@@ -76,6 +82,7 @@ impl LossValues {
         self.bg += w * o.bg;
         self.centre += w * o.centre;
         self.pull += w * o.pull;
+        self.area += w * o.area;
     }
 }
 
@@ -125,6 +132,19 @@ pub fn centring(centroid: &Tensor) -> Result<Tensor> {
     centroid.sqr()?.sum_all()? / b as f64
 }
 
+/// Σ of every decoded glimpse's alpha times its particle's transparency, averaged over the
+/// batch: the area each particle paints, in glimpse pixels. Alpha that paints the background's
+/// own colour costs no reconstruction, so without this term a glimpse may carry alpha anywhere
+/// it is invisible, and its alpha centroid is not where the object it draws is.
+///
+/// # Shapes
+/// `alpha` `[B, M, 1, S, S]`, `obj_on` `[B, M, 1]` → scalar
+pub fn alpha_area(alpha: &Tensor, obj_on: &Tensor) -> Result<Tensor> {
+    let (b, m, _, _, _) = alpha.dims5()?;
+    let per = alpha.reshape((b, m, ()))?.sum(2)?; // [B, M]
+    (per * obj_on.reshape((b, m))?)?.sum_all()? / b as f64
+}
+
 /// Σ over particles of ‖z − sg(z + c·s)‖², averaged over the batch: pulls each position `z`
 /// (`[B, M, 2]`, image units) towards where the particle draws, the centroid `c` of its alpha
 /// (`[B, M, 2]`, glimpse units) scaled by its glimpse size `s` (`[B, M, 2]`, fraction of the
@@ -171,7 +191,12 @@ pub fn elbo(cfg: &Config, x: &Tensor, o: &Output, phase: Phase) -> Result<Loss> 
             total = (total + (&pull * cfg.pull_weight)?)?;
         }
     }
-    Ok(Loss { total, rec, chamfer, offset, scale, depth, obj_on, features, bg, centre, pull })
+    let mut area = rec.zeros_like()?;
+    if !phase.warmup && cfg.area_weight != 0.0 {
+        area = alpha_area(&o.dec_alpha, &o.obj_on)?;
+        total = (total + (&area * cfg.area_weight)?)?;
+    }
+    Ok(Loss { total, rec, chamfer, offset, scale, depth, obj_on, features, bg, centre, pull, area })
 }
 
 /// PSNR in dB of a reconstruction against images in [0, 1].
@@ -249,6 +274,24 @@ mod tests {
         // Forward (over kp): 0 + 0 + ½·4; reverse (over mu): 0 + 0.
         let v = chamfer_kl(&mu, &kp, 1.0)?.to_scalar::<f64>()?;
         assert!((v - 2.0).abs() < 1e-12, "{v}");
+        Ok(())
+    }
+
+    #[test]
+    fn alpha_area_is_the_painted_area_weighted_by_transparency() -> Result<()> {
+        let dev = Device::Cpu;
+        // Two particles of 4×4 glimpses: one paints 3 pixels at 0.5, the other 16 at 1.
+        let mut a = vec![0f32; 2 * 16];
+        a[..3].copy_from_slice(&[0.5; 3]);
+        a[16..].copy_from_slice(&[1.0; 16]);
+        let alpha = candle_core::Var::from_tensor(&Tensor::from_vec(a, (1, 2, 1, 4, 4), &dev)?)?;
+        let on = Tensor::from_vec(vec![1f32, 0.25], (1, 2, 1), &dev)?;
+        let v = alpha_area(alpha.as_tensor(), &on)?;
+        assert!((v.to_scalar::<f32>()? - (1.5 + 4.0)).abs() < 1e-5);
+        // d/dα is the particle's transparency.
+        let g = v.backward()?.get(&alpha).expect("grad").flatten_all()?.to_vec1::<f32>()?;
+        assert!(g[..16].iter().all(|&x| (x - 1.0).abs() < 1e-6));
+        assert!(g[16..].iter().all(|&x| (x - 0.25).abs() < 1e-6));
         Ok(())
     }
 }

@@ -506,7 +506,9 @@ impl Dlp {
         let (b, m, n) = z_f.dims3()?;
         let (s, hw) = (self.cfg.glimpse_size, self.cfg.image_size);
         let dec = self.dec.forward(&z_f.reshape((b * m, n))?)?.reshape((b, m, 4, s, s))?;
-        let placed = paste(&dec, z, &candle_nn::ops::sigmoid(z_scale)?, hw, hw)?; // [B, M, 4, H, W]
+        let size = candle_nn::ops::sigmoid(z_scale)?;
+        let at = if self.cfg.centroid_paste { centroid_on(&dec, z, &size)? } else { z.clone() };
+        let placed = paste(&dec, &at, &size, hw, hw)?; // [B, M, 4, H, W]
         // Values stay in [0, 1] (bilinear of sigmoids with zero padding): the original's
         // clamp(0, 1) is the identity here.
         let mut alpha = placed.narrow(2, 0, 1)?; // [B, M, 1, H, W]
@@ -621,6 +623,17 @@ fn beta_params(log_a: &Tensor, log_b: &Tensor) -> Result<(Tensor, Tensor)> {
     Ok((log_a.exp()?.clamp(1e-5, f64::INFINITY)?, log_b.exp()?.clamp(1e-5, f64::INFINITY)?))
 }
 
+/// Where to paste decoded RGBA glimpses `dec` of size `size` (fraction of the image side) so
+/// that the centroid of each one's alpha lands on `z`: `z − c·size`, with `c` the alpha
+/// centroid in glimpse units (a glimpse spans `z ± size`). [`Config::centroid_paste`].
+///
+/// # Shapes
+/// `dec` `[B, M, 4, S, S]`, `z`, `size` `[B, M, 2]` → `[B, M, 2]`
+pub fn centroid_on(dec: &Tensor, z: &Tensor, size: &Tensor) -> Result<Tensor> {
+    let c = crate::loss::alpha_centroid(&dec.narrow(2, 0, 1)?)?;
+    z - (c * size)?
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -668,6 +681,49 @@ mod tests {
         assert_eq!(zeros, 16 * 16);
         assert_eq!(m[20 * 64 + 40], 0.0);
         assert_eq!(m[20 * 64 + 50], 1.0);
+        Ok(())
+    }
+
+    /// The alpha centroid (row, col) of pasted glimpses `[1, M, 4, H, W]`, image units.
+    fn image_centroid(placed: &Tensor) -> Result<Vec<f32>> {
+        let m = placed.dim(1)?;
+        let c = crate::loss::alpha_centroid(&placed.narrow(2, 0, 1)?)?;
+        // alpha_centroid's unit axis of the whole image is the image's own coordinates.
+        let v = c.flatten_all()?.to_vec1::<f32>()?;
+        assert_eq!(v.len(), 2 * m);
+        Ok(v)
+    }
+
+    #[test]
+    fn centroid_paste_puts_the_drawn_alpha_on_the_position() -> Result<()> {
+        let dev = Device::Cpu;
+        // Two glimpses of 16 px whose alpha is a 4×4 block off the glimpse centre (rows 2–5,
+        // cols 9–12 and rows 10–13, cols 1–4), RGB constant.
+        let s = 16;
+        let mut dec = vec![0.5f32; 2 * 4 * s * s];
+        for (k, (r0, c0)) in [(2, 9), (10, 1)].into_iter().enumerate() {
+            for v in &mut dec[k * 4 * s * s..k * 4 * s * s + s * s] {
+                *v = 0.0;
+            }
+            for r in r0..r0 + 4 {
+                for c in c0..c0 + 4 {
+                    dec[k * 4 * s * s + r * s + c] = 1.0;
+                }
+            }
+        }
+        let dec = Tensor::from_vec(dec, (1, 2, 4, s, s), &dev)?;
+        let z = Tensor::from_vec(vec![0.1f32, -0.2, -0.3, 0.25], (1, 2, 2), &dev)?;
+        let size = Tensor::full(0.25f32, (1, 2, 2), &dev)?;
+        let zv = z.flatten_all()?.to_vec1::<f32>()?;
+        let at = centroid_on(&dec, &z, &size)?;
+        let centred = image_centroid(&paste(&dec, &at, &size, 64, 64)?)?;
+        let plain = image_centroid(&paste(&dec, &z, &size, 64, 64)?)?;
+        // 0.3 px of a 64 px image is 0.0095 units; the blocks are ~0.7 glimpse units off
+        // centre, 0.17 units (5.6 px) in the image.
+        for i in 0..4 {
+            assert!((centred[i] - zv[i]).abs() < 0.0095, "{i}: {} vs {}", centred[i], zv[i]);
+            assert!((plain[i] - zv[i]).abs() > 0.05, "{i}: {} vs {}", plain[i], zv[i]);
+        }
         Ok(())
     }
 }

@@ -601,8 +601,8 @@ mod tests {
         let mut cfg = tiny();
         cfg.warmup_epochs = 1;
         cfg.noisy_epochs = 1;
-        // The centring term and the position pull from the noisy phase on.
-        (cfg.centre_weight, cfg.pull_weight) = (1.0, 1.0);
+        // The centring term, the position pull and the alpha area from the noisy phase on.
+        (cfg.centre_weight, cfg.pull_weight, cfg.area_weight) = (1.0, 1.0, 0.01);
         let dev = Device::Cpu;
         let set = squares(8, 32, 5); // 2 steps per epoch: crosses the warm-up boundary
         let (vm, model) = new_model(&cfg, 4, &dev)?;
