@@ -701,17 +701,13 @@ pub fn dlp_eval(a: DlpEvalArgs) -> Result<()> {
         let z = o.z.flatten_all()?.to_vec1::<f32>()?;
         let on = o.obj_on.flatten_all()?.to_vec1::<f32>()?;
         let kp_p = o.kp_p.flatten_all()?.to_vec1::<f32>()?;
-        // Pixel offset of particle j's alpha centroid from its position, (row, col): the
-        // centroid in glimpse units times the glimpse's half side in pixels (zero when the
-        // glimpses are pasted centroid on position).
-        let half_side = (candle_nn::ops::sigmoid(&o.z_scale)? * ((r - 1) as f64 / 2.0))?;
-        let drawn_px = if cfg.centroid_paste {
-            vec![0f32; o.z.elem_count()]
-        } else {
-            (ec_dlp::loss::alpha_centroid(&o.dec_alpha)? * half_side)?
-                .flatten_all()?
-                .to_vec1::<f32>()? // [B·M·2]
-        };
+        // Pixel offset of particle j's alpha centroid from its position, (row, col): the drawn
+        // offset in image units times the image's half side in pixels.
+        let c = ec_dlp::loss::alpha_centroid(&o.dec_alpha)?;
+        let drawn_px = (ec_dlp::loss::drawn_offset(&cfg, &c, &o.z_scale)?
+            * ((r - 1) as f64 / 2.0))?
+            .flatten_all()?
+            .to_vec1::<f32>()?; // [B·M·2]
         let drawn = |j: usize| (drawn_px[2 * j], drawn_px[2 * j + 1]);
         for (b, &i) in idx.iter().enumerate() {
             let rf = val.refs[i];

@@ -145,14 +145,25 @@ pub fn alpha_area(alpha: &Tensor, obj_on: &Tensor) -> Result<Tensor> {
     (per * obj_on.reshape((b, m))?)?.sum_all()? / b as f64
 }
 
-/// Σ over particles of ‖z − sg(z + c·s)‖², averaged over the batch: pulls each position `z`
-/// (`[B, M, 2]`, image units) towards where the particle draws, the centroid `c` of its alpha
-/// (`[B, M, 2]`, glimpse units) scaled by its glimpse size `s` (`[B, M, 2]`, fraction of the
-/// image side; a glimpse spans z ± s). The target is detached, so the gradient reaches the
-/// positions alone: −2·c·s per particle. The value is Σ ‖c·s‖² / B.
-pub fn position_pull(z: &Tensor, centroid: &Tensor, scale: &Tensor) -> Result<Tensor> {
+/// Where each particle paints relative to its position, in image units: the centroid `c` of
+/// its decoded alpha (`[B, M, 2]`, glimpse units, [`alpha_centroid`]) times its glimpse size
+/// `sigmoid(z_scale)` (a glimpse spans z ± s); zero when the glimpses are pasted centroid on
+/// position ([`Config::centroid_paste`]).
+pub fn drawn_offset(cfg: &Config, centroid: &Tensor, z_scale: &Tensor) -> Result<Tensor> {
+    if cfg.centroid_paste {
+        centroid.zeros_like()
+    } else {
+        centroid * candle_nn::ops::sigmoid(z_scale)?
+    }
+}
+
+/// Σ over particles of ‖z − sg(z + d)‖², averaged over the batch: pulls each position `z`
+/// (`[B, M, 2]`, image units) towards where the particle draws, `z + d` with `d` its
+/// [`drawn_offset`]. The target is detached, so the gradient reaches the positions alone:
+/// −2·d per particle. The value is Σ ‖d‖² / B.
+pub fn position_pull(z: &Tensor, drawn: &Tensor) -> Result<Tensor> {
     let b = z.dim(0)?;
-    let target = (z + (centroid * scale)?)?.detach();
+    let target = (z + drawn)?.detach();
     (z - target)?.sqr()?.sum_all()? / b as f64
 }
 
@@ -186,8 +197,7 @@ pub fn elbo(cfg: &Config, x: &Tensor, o: &Output, phase: Phase) -> Result<Loss> 
             total = (total + (&centre * cfg.centre_weight)?)?;
         }
         if cfg.pull_weight != 0.0 {
-            let s = candle_nn::ops::sigmoid(&o.z_scale)?;
-            pull = position_pull(&o.z, &c.detach(), &s.detach())?;
+            pull = position_pull(&o.z, &drawn_offset(cfg, &c, &o.z_scale)?)?;
             total = (total + (&pull * cfg.pull_weight)?)?;
         }
     }
@@ -253,7 +263,7 @@ mod tests {
         let z = candle_core::Var::new(&[[[0.1f32, -0.2], [0.3, 0.0]]], &dev)?;
         let c = candle_core::Var::new(&[[[0.5f32, -0.25], [0.0, 1.0]]], &dev)?;
         let s = Tensor::new(&[[[0.2f32, 0.2], [0.1, 0.4]]], &dev)?;
-        let pull = position_pull(z.as_tensor(), &c.as_tensor().detach(), &s)?;
+        let pull = position_pull(z.as_tensor(), &(c.as_tensor() * &s)?)?;
         // Σ ‖c·s‖² = 0.1² + 0.05² + 0 + 0.4².
         let v = pull.to_scalar::<f32>()?;
         assert!((v - (0.01 + 0.0025 + 0.16)).abs() < 1e-6, "{v}");
