@@ -569,6 +569,13 @@ pub struct DlpEvalArgs {
     /// Distance in pixels within which a particle counts as on a cube.
     #[arg(long, default_value_t = 2.0)]
     pub radius: f32,
+    /// Also measure coverage with only each image's K particles of largest contribution
+    /// (`Dlp::contributions`: how much a particle changes the image from the background),
+    /// the selection a pixel policy with few tokens would need, and how often an opaque
+    /// particle lies within 2 × radius of the projected end effector, with all particles and
+    /// with the K.
+    #[arg(long)]
+    pub topk: Option<usize>,
 }
 
 /// A DLP keypoint coordinate in [-1, 1] as a pixel coordinate of an image of side `r`
@@ -681,6 +688,11 @@ pub fn dlp_eval(a: DlpEvalArgs) -> Result<()> {
     let mut drawn_by_colour = shift_by_colour.clone();
     let mut covered_drawn = 0usize;
     let (mut miss_transparent, mut miss_crowded) = (0usize, 0usize);
+    // Particles with transparency > 0.5, of all: whether transparency can select particles.
+    let (mut opaque, mut particles) = (0usize, 0usize);
+    // With --topk: cubes covered by the K particles of largest contribution; end effectors
+    // in the image, and those with an opaque particle near them (all particles, the K).
+    let (mut covered_topk, mut ees, mut ee_all, mut ee_topk) = (0usize, 0usize, 0usize, 0usize);
     let t0 = Instant::now();
     for idx in picks.chunks(32) {
         let x = val.batch(idx, &dev)?;
@@ -700,6 +712,8 @@ pub fn dlp_eval(a: DlpEvalArgs) -> Result<()> {
         chroma_rec += chroma(&o.rec)?;
         let z = o.z.flatten_all()?.to_vec1::<f32>()?;
         let on = o.obj_on.flatten_all()?.to_vec1::<f32>()?;
+        opaque += on.iter().filter(|&&v| v > 0.5).count();
+        particles += on.len();
         let kp_p = o.kp_p.flatten_all()?.to_vec1::<f32>()?;
         // Pixel offset of particle j's alpha centroid from its position, (row, col): the drawn
         // offset in image units times the image's half side in pixels.
@@ -709,13 +723,39 @@ pub fn dlp_eval(a: DlpEvalArgs) -> Result<()> {
             .flatten_all()?
             .to_vec1::<f32>()?; // [B·M·2]
         let drawn = |j: usize| (drawn_px[2 * j], drawn_px[2 * j + 1]);
+        let m = cfg.n_kp_enc;
+        // Per image, whether particle j is among its K of largest contribution.
+        let mut in_topk = vec![false; on.len()];
+        if let Some(k) = a.topk {
+            let contrib = model.contributions(&o)?.flatten_all()?.to_vec1::<f32>()?;
+            for b in 0..idx.len() {
+                let mut order: Vec<usize> = (b * m..(b + 1) * m).collect();
+                order.sort_by(|&p, &q| contrib[q].total_cmp(&contrib[p]));
+                for &j in order.iter().take(k) {
+                    in_topk[j] = true;
+                }
+            }
+        }
         for (b, &i) in idx.iter().enumerate() {
             let rf = val.refs[i];
             let ds = &datasets[rf.dataset];
             let poses = ds.read_f32("object_poses", rf.episode, rf.step..rf.step + 1)?;
             // Palette index of every object, as recorded by the collection.
             let colors = ds.read_episode_f32("colors", rf.episode)?;
-            let m = cfg.n_kp_enc;
+            let within_px = |j: usize, (row, col): (f32, f32), radius: f32| {
+                (kp_to_px(z[2 * j], r) - row).hypot(kp_to_px(z[2 * j + 1], r) - col) <= radius
+            };
+            if a.topk.is_some() {
+                let ee = ds.read_f32("ee_pos", rf.episode, rf.step..rf.step + 1)?;
+                let p = glam::Vec3::new(ee[0], ee[1], ee[2]);
+                if let Some((col, row)) = cams[rf.view].project(p, r as u32) {
+                    let at = (row - 0.5, col - 0.5);
+                    let near = |j: &usize| on[*j] > 0.5 && within_px(*j, at, 2.0 * a.radius);
+                    ees += 1;
+                    ee_all += usize::from((b * m..(b + 1) * m).any(|j| near(&j)));
+                    ee_topk += usize::from((b * m..(b + 1) * m).any(|j| in_topk[j] && near(&j)));
+                }
+            }
             // Camera pixels have centres at +0.5; DLP pixel k is centre k.
             let centres: Vec<Option<(f32, f32)>> = poses
                 .chunks(7)
@@ -785,6 +825,10 @@ pub fn dlp_eval(a: DlpEvalArgs) -> Result<()> {
                     })
                     .fold(f32::INFINITY, f32::min);
                 covered_drawn += usize::from(drawn_d <= a.radius);
+                covered_topk += usize::from(
+                    (b * m..(b + 1) * m)
+                        .any(|j| in_topk[j] && on[j] > 0.5 && within_px(j, (row, col), a.radius)),
+                );
                 let d = hit.map_or(f32::INFINITY, |(dy, dx)| dy.hypot(dx));
                 // In range: the colour lookup above errs otherwise.
                 let c = palette_index.unwrap_or(0);
@@ -860,6 +904,23 @@ pub fn dlp_eval(a: DlpEvalArgs) -> Result<()> {
         a.radius,
         2.0 * a.radius
     );
+    println!(
+        "particles with transparency > 0.5: {opaque}/{particles} = {:.1}% ({:.1} of {} per image)",
+        share(opaque as f64, particles as f64),
+        opaque as f64 / n.max(1) as f64,
+        cfg.n_kp_enc
+    );
+    if let Some(k) = a.topk {
+        println!(
+            "keeping each image's {k} particles of largest contribution: visible cubes covered within {} px {covered_topk}/{cubes} = {:.1}%; end effectors with an opaque particle within {} px: {ee_topk}/{ees} = {:.1}% (all {m} particles: {ee_all}/{ees} = {:.1}%)",
+            a.radius,
+            share(covered_topk as f64, cubes as f64),
+            2.0 * a.radius,
+            share(ee_topk as f64, ees as f64),
+            share(ee_all as f64, ees as f64),
+            m = cfg.n_kp_enc
+        );
+    }
     let colours: Vec<String> = by_colour
         .iter()
         .zip(ec_sim_push::geometry::PALETTE_NAMES)

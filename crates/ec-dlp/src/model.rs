@@ -504,11 +504,9 @@ impl Dlp {
         alpha_noise: Option<(f64, &mut ChaCha8Rng)>,
     ) -> Result<(Tensor, Tensor, Tensor)> {
         let (b, m, n) = z_f.dims3()?;
-        let (s, hw) = (self.cfg.glimpse_size, self.cfg.image_size);
+        let s = self.cfg.glimpse_size;
         let dec = self.dec.forward(&z_f.reshape((b * m, n))?)?.reshape((b, m, 4, s, s))?;
-        let size = candle_nn::ops::sigmoid(z_scale)?;
-        let at = if self.cfg.centroid_paste { centroid_on(&dec, z, &size)? } else { z.clone() };
-        let placed = paste(&dec, &at, &size, hw, hw)?; // [B, M, 4, H, W]
+        let placed = self.place(&dec, z, z_scale)?; // [B, M, 4, H, W]
         // Values stay in [0, 1] (bilinear of sigmoids with zero padding): the original's
         // clamp(0, 1) is the identity here.
         let mut alpha = placed.narrow(2, 0, 1)?; // [B, M, 1, H, W]
@@ -526,6 +524,32 @@ impl Dlp {
         let bg_mask = (1.0 - w.sum(1)?)?; // [B, 1, H, W]
         let rec = (bg_mask.broadcast_mul(bg)? + &fg)?;
         Ok((rec, fg, dec))
+    }
+
+    /// Decoded RGBA glimpses `dec` `[B, M, 4, S, S]` pasted onto image-sized canvases at `z`
+    /// with window `sigmoid(z_scale)` (at `z − c·s` under [`Config::centroid_paste`]):
+    /// `[B, M, 4, H, W]`.
+    fn place(&self, dec: &Tensor, z: &Tensor, z_scale: &Tensor) -> Result<Tensor> {
+        let hw = self.cfg.image_size;
+        let size = candle_nn::ops::sigmoid(z_scale)?;
+        let at = if self.cfg.centroid_paste { centroid_on(dec, z, &size)? } else { z.clone() };
+        paste(dec, &at, &size, hw, hw)
+    }
+
+    /// How much each particle of a forward pass changes the image from its background:
+    /// `obj_on · Σ_pixels α · |rgb − bg|₁` over its pasted glimpse, occlusion by other
+    /// particles ignored. A key for keeping a few particles of an image (those that paint
+    /// something other than the background), where transparency cannot tell (all opaque).
+    ///
+    /// # Shapes
+    /// `o` of a batch of B images → `[B, M]`
+    pub fn contributions(&self, o: &Output) -> Result<Tensor> {
+        let dec = Tensor::cat(&[&o.dec_alpha, &o.dec_rgb], 2)?;
+        let placed = self.place(&dec, &o.z, &o.z_scale)?;
+        let alpha = placed.narrow(2, 0, 1)?; // [B, M, 1, H, W]
+        let diff = placed.narrow(2, 1, 3)?.broadcast_sub(&o.bg.unsqueeze(1)?)?.abs()?;
+        let per = alpha.broadcast_mul(&diff)?.sum((2, 3, 4))?; // [B, M]
+        per * o.obj_on.squeeze(2)?
     }
 
     /// Background image from its latent `[B, n_bg]`.
@@ -681,6 +705,49 @@ mod tests {
         assert_eq!(zeros, 16 * 16);
         assert_eq!(m[20 * 64 + 40], 0.0);
         assert_eq!(m[20 * 64 + 50], 1.0);
+        Ok(())
+    }
+
+    #[test]
+    fn contributions_measure_what_a_particle_paints_over_the_background() -> Result<()> {
+        let cfg = tiny();
+        let vm = VarMap::new();
+        let model = Dlp::new(&cfg, seeded_var_builder(&vm, 0, DType::F32, &Device::Cpu))?;
+        let x = Tensor::rand(0f32, 1.0, (2, 3, 64, 64), &Device::Cpu)?;
+        let mut o = model.forward(&x, Phase::NORMAL, None)?;
+        let c = model.contributions(&o)?;
+        assert_eq!(c.dims(), &[2, 24]);
+        let v = c.flatten_all()?.to_vec1::<f32>()?;
+        assert!(v.iter().all(|x| x.is_finite() && *x >= 0.0), "{v:?}");
+        // Painting the background's own colour changes nothing; a difference d counts d per
+        // channel, linearly. (Alpha on an 8×8 block in the middle of each glimpse, as a trained
+        // decoder paints: at a glimpse's edge the zero padding darkens what is pasted.)
+        o.bg = Tensor::full(0.5f32, o.bg.shape(), &Device::Cpu)?;
+        let s = cfg.glimpse_size;
+        let block: Vec<f32> =
+            (0..s * s)
+                .map(|k| {
+                    if (4..12).contains(&(k / s)) && (4..12).contains(&(k % s)) { 1.0 } else { 0.0 }
+                })
+                .collect();
+        let n = o.dec_alpha.elem_count() / (s * s);
+        o.dec_alpha = Tensor::from_vec(block.repeat(n), o.dec_alpha.shape(), &Device::Cpu)?;
+        let with_rgb = |o: &mut Output, rgb: f32| -> Result<Vec<f32>> {
+            o.dec_rgb = Tensor::full(rgb, o.dec_rgb.shape(), &Device::Cpu)?;
+            model.contributions(o)?.flatten_all()?.to_vec1::<f32>()
+        };
+        assert!(with_rgb(&mut o, 0.5)?.iter().all(|x| x.abs() < 1e-4));
+        let (d1, d2) = (with_rgb(&mut o, 0.6)?, with_rgb(&mut o, 0.7)?);
+        for (a, b) in d1.iter().zip(&d2) {
+            assert!(*a > 0.0 && (b - 2.0 * a).abs() <= 1e-3 * b, "{a} {b}");
+        }
+        // A transparent particle contributes nothing; the others keep their value.
+        let mut on = o.obj_on.flatten_all()?.to_vec1::<f32>()?;
+        on[3] = 0.0;
+        o.obj_on = Tensor::from_vec(on, o.obj_on.shape(), &Device::Cpu)?;
+        let after = model.contributions(&o)?.flatten_all()?.to_vec1::<f32>()?;
+        assert_eq!(after[3], 0.0);
+        assert_eq!(after[4], d2[4]);
         Ok(())
     }
 
