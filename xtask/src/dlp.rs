@@ -742,27 +742,31 @@ pub fn dlp_eval(a: DlpEvalArgs) -> Result<()> {
             let poses = ds.read_f32("object_poses", rf.episode, rf.step..rf.step + 1)?;
             // Palette index of every object, as recorded by the collection.
             let colors = ds.read_episode_f32("colors", rf.episode)?;
-            let within_px = |j: usize, (row, col): (f32, f32), radius: f32| {
-                (kp_to_px(z[2 * j], r) - row).hypot(kp_to_px(z[2 * j + 1], r) - col) <= radius
+            // (row, col) offset in pixels of keypoint j of `p` from the pixel `at`.
+            let px_offset = |p: &[f32], j: usize, (row, col): (f32, f32)| {
+                (kp_to_px(p[2 * j], r) - row, kp_to_px(p[2 * j + 1], r) - col)
+            };
+            let within_px = |j: usize, at: (f32, f32), radius: f32| {
+                let (dy, dx) = px_offset(&z, j, at);
+                dy.hypot(dx) <= radius
+            };
+            // A world point as a DLP pixel position (row, col), if it is in the image: camera
+            // pixels have centres at +0.5, DLP pixel k is centre k.
+            let to_px = |p: glam::Vec3| {
+                cams[rf.view].project(p, r as u32).map(|(col, row)| (row - 0.5, col - 0.5))
             };
             if a.topk.is_some() {
                 let ee = ds.read_f32("ee_pos", rf.episode, rf.step..rf.step + 1)?;
-                let p = glam::Vec3::new(ee[0], ee[1], ee[2]);
-                if let Some((col, row)) = cams[rf.view].project(p, r as u32) {
-                    let at = (row - 0.5, col - 0.5);
+                if let Some(at) = to_px(glam::Vec3::new(ee[0], ee[1], ee[2])) {
                     let near = |j: &usize| on[*j] > 0.5 && within_px(*j, at, 2.0 * a.radius);
                     ees += 1;
                     ee_all += usize::from((b * m..(b + 1) * m).any(|j| near(&j)));
                     ee_topk += usize::from((b * m..(b + 1) * m).any(|j| in_topk[j] && near(&j)));
                 }
             }
-            // Camera pixels have centres at +0.5; DLP pixel k is centre k.
             let centres: Vec<Option<(f32, f32)>> = poses
                 .chunks(7)
-                .map(|pose| {
-                    let p = glam::Vec3::new(pose[0], pose[1], pose[2]);
-                    cams[rf.view].project(p, r as u32).map(|(col, row)| (row - 0.5, col - 0.5))
-                })
+                .map(|pose| to_px(glam::Vec3::new(pose[0], pose[1], pose[2])))
                 .collect();
             let mut near = vec![false; r * r];
             for (j, centre) in centres.iter().enumerate() {
@@ -792,9 +796,7 @@ pub fn dlp_eval(a: DlpEvalArgs) -> Result<()> {
                 if let Some((cy, cx)) = colour_centroid(val.pixels(i), r, row, col, colour, 4) {
                     centroid[rf.view].add(cy - row, cx - col);
                 }
-                let offset = |p: &[f32], j: usize| {
-                    (kp_to_px(p[2 * j], r) - row, kp_to_px(p[2 * j + 1], r) - col)
-                };
+                let offset = |p: &[f32], j: usize| px_offset(p, j, (row, col));
                 let nearest = |it: &mut dyn Iterator<Item = (f32, f32)>| {
                     it.min_by(|p, q| p.0.hypot(p.1).total_cmp(&q.0.hypot(q.1)))
                 };
