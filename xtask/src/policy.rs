@@ -86,6 +86,17 @@ pub struct TrainArgs {
     /// The learning rate at the end of the decay (default: a tenth of `--lr`).
     #[arg(long, requires = "lr_decay_from")]
     pub lr_final: Option<f64>,
+    /// Token width D in place of the preset's (the input and output MLPs' hidden width
+    /// follows it). A pixel window has 245 tokens, so a narrower network is the main lever on
+    /// a CPU step's cost; the head count must divide it.
+    #[arg(long)]
+    pub width: Option<usize>,
+    /// Transformer blocks in place of the preset's.
+    #[arg(long)]
+    pub layers: Option<usize>,
+    /// Attention heads in place of the preset's.
+    #[arg(long)]
+    pub heads: Option<usize>,
 }
 
 /// `loss.png` from `log.jsonl`: the weighted loss and the first-action loss, log scale.
@@ -181,6 +192,12 @@ pub fn train(a: TrainArgs) -> Result<()> {
         }
     };
     net_cfg.horizon = horizon;
+    if let Some(w) = a.width {
+        (net_cfg.width, net_cfg.hidden) = (w, w);
+    }
+    net_cfg.layers = a.layers.unwrap_or(net_cfg.layers);
+    net_cfg.heads = a.heads.unwrap_or(net_cfg.heads);
+    net_cfg.validate().map_err(|e| anyhow::anyhow!("--width/--layers/--heads: {e}"))?;
     let diffusion_cfg = DiffusionConfig::paper(horizon, ad, views * k * f);
     let diffusion = Diffusion::new(diffusion_cfg.clone(), &dev)?;
     let varmap = VarMap::new();
@@ -622,6 +639,9 @@ mod tests {
             batch: None,
             lr_decay_from: None,
             lr_final: None,
+            width: None,
+            layers: None,
+            heads: None,
         }
     }
 

@@ -122,6 +122,11 @@ fn exp_rows(p: &mut [f32], t: usize, scale: f32, inv: &mut [f32]) {
         // SAFETY: AVX-512 detected.
         return unsafe { exp_rows_x16(p, t, scale, inv) };
     }
+    #[cfg(target_arch = "x86_64")]
+    if math::has_avx2_fma() {
+        // SAFETY: AVX2 and FMA detected.
+        return unsafe { exp_rows_x8(p, t, scale, inv) };
+    }
     for (row, inv) in p.chunks_exact_mut(t).zip(inv) {
         let max = row.iter().copied().fold(f32::NEG_INFINITY, f32::max);
         row.iter_mut().for_each(|v| *v = math::exp((*v - max) * scale));
@@ -156,6 +161,40 @@ fn exp_rows_x16(p: &mut [f32], t: usize, scale: f32, inv: &mut [f32]) {
             }
             *inv = 1.0 / _mm512_reduce_add_ps(sum);
         }
+    }
+}
+
+/// [`exp_rows`] on 8 AVX2 lanes; each row's last `t % 8` entries take the scalar `exp`.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+fn exp_rows_x8(p: &mut [f32], t: usize, scale: f32, inv: &mut [f32]) {
+    use std::arch::x86_64::*;
+    let full = t - t % 8;
+    for (row, inv) in p.chunks_exact_mut(t).zip(inv) {
+        let max = row.iter().copied().fold(f32::NEG_INFINITY, f32::max);
+        let ptr = row.as_mut_ptr();
+        // SAFETY: j + 8 ≤ full ≤ t, inside the row.
+        let lanes = unsafe {
+            let (mx, sc) = (_mm256_set1_ps(max), _mm256_set1_ps(scale));
+            let mut sum = _mm256_setzero_ps();
+            for j in (0..full).step_by(8) {
+                let x = _mm256_mul_ps(_mm256_sub_ps(_mm256_loadu_ps(ptr.add(j)), mx), sc);
+                let e = math::x8::exp(x);
+                sum = _mm256_add_ps(sum, e);
+                _mm256_storeu_ps(ptr.add(j), e);
+            }
+            let mut s = [0f32; 8];
+            _mm256_storeu_ps(s.as_mut_ptr(), sum);
+            s.iter().sum::<f32>()
+        };
+        let tail: f32 = row[full..]
+            .iter_mut()
+            .map(|v| {
+                *v = math::exp((*v - max) * scale);
+                *v
+            })
+            .sum();
+        *inv = 1.0 / (lanes + tail);
     }
 }
 

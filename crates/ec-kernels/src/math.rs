@@ -1,5 +1,6 @@
 //! `exp` and `erf` for f32 without libm calls: scalar versions for tails and CPUs without
-//! AVX-512, and 16-lane AVX-512 versions ([`x16`]) for the hot loops.
+//! vector units, 16-lane AVX-512 versions ([`x16`]) and 8-lane AVX2 + FMA versions ([`x8`],
+//! for CPUs without AVX-512) for the hot loops.
 
 /// `e^x` for f32, relative error below 2e-7 on [−87, 88]; 0 below, +∞-free above (clamped).
 ///
@@ -10,7 +11,7 @@ pub(crate) fn exp(x: f32) -> f32 {
     const LN2_HI: f32 = 0.693_359_4;
     const LN2_LO: f32 = -2.121_944_4e-4;
     let x = x.clamp(-87.3, 88.3);
-    let n = (x * std::f32::consts::LOG2_E).round();
+    let n = round(x * std::f32::consts::LOG2_E);
     let r = (x - n * LN2_HI) - n * LN2_LO;
     // Taylor coefficients 1/k! up to k = 6 (Horner).
     let p = 1.0
@@ -20,6 +21,27 @@ pub(crate) fn exp(x: f32) -> f32 {
     // 2^n for n in [−126, 127]: the biased exponent.
     let bits = ((n as i32 + 127).clamp(0, 255) as u32) << 23;
     p * f32::from_bits(bits)
+}
+
+/// `x` rounded to the nearest integer, ties to even, for |x| < 2²²: adding and subtracting
+/// 1.5·2²³ leaves no fraction bits. `f32::round` is a libm call without SSE4.1, which took 6 %
+/// of a pixel-policy training step on an AVX2 host.
+#[inline(always)]
+fn round(x: f32) -> f32 {
+    const MAGIC: f32 = 12_582_912.0;
+    (x + MAGIC) - MAGIC
+}
+
+/// Whether this CPU has AVX2 and FMA, for the [`x8`] versions.
+pub(crate) fn has_avx2_fma() -> bool {
+    #[cfg(target_arch = "x86_64")]
+    {
+        std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma")
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    {
+        false
+    }
 }
 
 /// The error function, absolute error below 3e-7 (Abramowitz & Stegun 7.1.26: 1.5e-7, plus the
@@ -126,6 +148,76 @@ pub(crate) mod x16 {
     }
 }
 
+/// 8-lane AVX2 + FMA versions of [`exp`], [`erf`] and the GELU value and derivative: the
+/// formulas of [`x16`] on 256-bit vectors, for CPUs without AVX-512 (results agree with the
+/// scalar ones to a few ulp). Callers handle row tails with the scalar versions.
+#[cfg(target_arch = "x86_64")]
+pub(crate) mod x8 {
+    use std::arch::x86_64::*;
+
+    #[inline]
+    #[target_feature(enable = "avx2,fma")]
+    pub(crate) fn exp(x: __m256) -> __m256 {
+        let x = _mm256_min_ps(_mm256_max_ps(x, _mm256_set1_ps(-87.3)), _mm256_set1_ps(88.3));
+        let n = _mm256_round_ps::<0x08>(_mm256_mul_ps(x, _mm256_set1_ps(std::f32::consts::LOG2_E)));
+        let r = _mm256_fnmadd_ps(n, _mm256_set1_ps(0.693_359_4), x);
+        let r = _mm256_fnmadd_ps(n, _mm256_set1_ps(-2.121_944_4e-4), r);
+        let mut p = _mm256_set1_ps(1.0 / 720.0);
+        for c in [1.0 / 120.0, 1.0 / 24.0, 1.0 / 6.0, 0.5, 1.0, 1.0] {
+            p = _mm256_fmadd_ps(p, r, _mm256_set1_ps(c));
+        }
+        let e = _mm256_add_epi32(_mm256_cvtps_epi32(n), _mm256_set1_epi32(127));
+        let e =
+            _mm256_min_epi32(_mm256_max_epi32(e, _mm256_setzero_si256()), _mm256_set1_epi32(255));
+        _mm256_mul_ps(p, _mm256_castsi256_ps(_mm256_slli_epi32::<23>(e)))
+    }
+
+    #[inline]
+    #[target_feature(enable = "avx2,fma")]
+    pub(crate) fn erf(x: __m256) -> __m256 {
+        let sign = _mm256_set1_ps(-0.0);
+        let ax = _mm256_andnot_ps(sign, x);
+        let one = _mm256_set1_ps(1.0);
+        let t = _mm256_div_ps(one, _mm256_fmadd_ps(_mm256_set1_ps(0.327_591_1), ax, one));
+        let mut poly = _mm256_set1_ps(1.061_405_4);
+        for c in [-1.453_152_1, 1.421_413_8, -0.284_496_74, 0.254_829_6] {
+            poly = _mm256_fmadd_ps(poly, t, _mm256_set1_ps(c));
+        }
+        poly = _mm256_mul_ps(poly, t);
+        let e = exp(_mm256_sub_ps(_mm256_setzero_ps(), _mm256_mul_ps(ax, ax)));
+        let y = _mm256_fnmadd_ps(poly, e, one); // 1 − poly·e, ≥ 0
+        let y = _mm256_or_ps(y, _mm256_and_ps(sign, x));
+        let x2 = _mm256_mul_ps(x, x);
+        let mut s = _mm256_set1_ps(-1.0 / 1320.0);
+        for c in [1.0 / 216.0, -1.0 / 42.0, 1.0 / 10.0, -1.0 / 3.0, 1.0] {
+            s = _mm256_fmadd_ps(s, x2, _mm256_set1_ps(c));
+        }
+        let series =
+            _mm256_mul_ps(_mm256_mul_ps(s, x), _mm256_set1_ps(std::f32::consts::FRAC_2_SQRT_PI));
+        let small = _mm256_cmp_ps::<_CMP_LT_OQ>(ax, _mm256_set1_ps(0.5));
+        _mm256_blendv_ps(y, series, small)
+    }
+
+    /// (gelu(u), gelu'(u)).
+    #[inline]
+    #[target_feature(enable = "avx2,fma")]
+    pub(crate) fn gelu_and_grad(u: __m256) -> (__m256, __m256) {
+        let half = _mm256_set1_ps(0.5);
+        let cdf = _mm256_mul_ps(
+            half,
+            _mm256_add_ps(
+                _mm256_set1_ps(1.0),
+                erf(_mm256_mul_ps(u, _mm256_set1_ps(std::f32::consts::FRAC_1_SQRT_2))),
+            ),
+        );
+        let pdf = _mm256_mul_ps(
+            _mm256_set1_ps(0.398_942_3),
+            exp(_mm256_mul_ps(_mm256_set1_ps(-0.5), _mm256_mul_ps(u, u))),
+        );
+        (_mm256_mul_ps(u, cdf), _mm256_fmadd_ps(u, pdf, cdf))
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -180,6 +272,53 @@ mod tests {
             e < 4e-7 && r < 3e-7 && g < 2e-6 && d < 1e-6,
             "exp {e:e} erf {r:e} gelu {g:e} gelu' {d:e}"
         );
+    }
+
+    #[cfg(target_arch = "x86_64")]
+    #[test]
+    fn the_8_lane_versions_match_libm() {
+        use std::arch::x86_64::*;
+        if !has_avx2_fma() {
+            return;
+        }
+        let xs: Vec<f32> = (0..8 * 1600).map(|i| -8.0 + i as f32 * 0.00125).collect();
+        let (mut e, mut r, mut g, mut d) = (0f64, 0f32, 0f32, 0f32);
+        for c in xs.chunks_exact(8) {
+            let mut out = [[0f32; 8]; 4];
+            // SAFETY: AVX2 and FMA checked above; 8-element buffers.
+            unsafe {
+                let x = _mm256_loadu_ps(c.as_ptr());
+                _mm256_storeu_ps(out[0].as_mut_ptr(), x8::exp(x));
+                _mm256_storeu_ps(out[1].as_mut_ptr(), x8::erf(x));
+                let (gv, dv) = x8::gelu_and_grad(x);
+                _mm256_storeu_ps(out[2].as_mut_ptr(), gv);
+                _mm256_storeu_ps(out[3].as_mut_ptr(), dv);
+            }
+            for (k, &x) in c.iter().enumerate() {
+                let want = f64::from(x).exp();
+                e = e.max((f64::from(out[0][k]) - want).abs() / want);
+                r = r.max((out[1][k] - libm::erff(x)).abs());
+                let cdf = 0.5 * (1.0 + libm::erff(x * std::f32::consts::FRAC_1_SQRT_2));
+                g = g.max((out[2][k] - x * cdf).abs());
+                let pdf = (-0.5 * x * x).exp() * 0.398_942_3;
+                d = d.max((out[3][k] - (cdf + x * pdf)).abs());
+                // And the scalar versions, which take the row tails, agree with the lanes.
+                assert!((exp(x) - out[0][k]).abs() <= 4e-7 * out[0][k], "exp({x})");
+                assert!((erf(x) - out[1][k]).abs() <= 4e-7, "erf({x})");
+            }
+        }
+        assert!(
+            e < 4e-7 && r < 3e-7 && g < 2e-6 && d < 1e-6,
+            "exp {e:e} erf {r:e} gelu {g:e} gelu' {d:e}"
+        );
+    }
+
+    #[test]
+    fn round_is_ties_to_even_over_the_exponent_range() {
+        for i in -2000..2000 {
+            let x = i as f32 * 0.0625;
+            assert_eq!(round(x), x.round_ties_even(), "{x}");
+        }
     }
 
     #[test]

@@ -34,6 +34,11 @@ fn gelu_rows(z: &[f32], bias: &[f32], y: &mut [f32]) {
         // SAFETY: AVX-512 detected.
         return unsafe { wide::gelu_rows(z, bias, y) };
     }
+    #[cfg(target_arch = "x86_64")]
+    if math::has_avx2_fma() {
+        // SAFETY: AVX2 and FMA detected.
+        return unsafe { wide::gelu_rows_x8(z, bias, y) };
+    }
     let f = bias.len();
     for (y, z) in y.chunks_exact_mut(f).zip(z.chunks_exact(f)) {
         for ((y, z), b) in y.iter_mut().zip(z).zip(bias) {
@@ -49,6 +54,11 @@ fn gelu_grad_rows(z: &[f32], bias: &[f32], dy: &[f32], dz: &mut [f32], acc: &mut
         // SAFETY: AVX-512 detected.
         return unsafe { wide::gelu_grad_rows(z, bias, dy, dz, acc) };
     }
+    #[cfg(target_arch = "x86_64")]
+    if math::has_avx2_fma() {
+        // SAFETY: AVX2 and FMA detected.
+        return unsafe { wide::gelu_grad_rows_x8(z, bias, dy, dz, acc) };
+    }
     let f = bias.len();
     for ((dz, z), dy) in dz.chunks_exact_mut(f).zip(z.chunks_exact(f)).zip(dy.chunks_exact(f)) {
         for ((((dz, z), dy), b), acc) in dz.iter_mut().zip(z).zip(dy).zip(bias).zip(acc.iter_mut())
@@ -61,10 +71,65 @@ fn gelu_grad_rows(z: &[f32], bias: &[f32], dy: &[f32], dz: &mut [f32], acc: &mut
 
 #[cfg(target_arch = "x86_64")]
 mod wide {
-    use crate::math::x16;
+    use crate::math::{x8, x16};
     use std::arch::x86_64::*;
 
     use x16::lanes as mask;
+
+    /// [`gelu_rows`] on 8 lanes; each row's last `f % 8` columns take the scalar formula.
+    #[target_feature(enable = "avx2,fma")]
+    pub(super) fn gelu_rows_x8(z: &[f32], bias: &[f32], y: &mut [f32]) {
+        let f = bias.len();
+        let full = f - f % 8;
+        for (y, z) in y.chunks_exact_mut(f).zip(z.chunks_exact(f)) {
+            for j in (0..full).step_by(8) {
+                // SAFETY: j + 8 ≤ full ≤ f, inside the rows.
+                unsafe {
+                    let u = _mm256_add_ps(
+                        _mm256_loadu_ps(z.as_ptr().add(j)),
+                        _mm256_loadu_ps(bias.as_ptr().add(j)),
+                    );
+                    _mm256_storeu_ps(y.as_mut_ptr().add(j), x8::gelu_and_grad(u).0);
+                }
+            }
+            for j in full..f {
+                y[j] = super::gelu(z[j] + bias[j]);
+            }
+        }
+    }
+
+    /// [`gelu_grad_rows`] on 8 lanes, with the same scalar tails.
+    #[target_feature(enable = "avx2,fma")]
+    pub(super) fn gelu_grad_rows_x8(
+        z: &[f32],
+        bias: &[f32],
+        dy: &[f32],
+        dz: &mut [f32],
+        acc: &mut [f32],
+    ) {
+        let f = bias.len();
+        let full = f - f % 8;
+        for ((dz, z), dy) in dz.chunks_exact_mut(f).zip(z.chunks_exact(f)).zip(dy.chunks_exact(f)) {
+            for j in (0..full).step_by(8) {
+                // SAFETY: j + 8 ≤ full ≤ f, inside the rows and `acc` (f long).
+                unsafe {
+                    let u = _mm256_add_ps(
+                        _mm256_loadu_ps(z.as_ptr().add(j)),
+                        _mm256_loadu_ps(bias.as_ptr().add(j)),
+                    );
+                    let g =
+                        _mm256_mul_ps(_mm256_loadu_ps(dy.as_ptr().add(j)), x8::gelu_and_grad(u).1);
+                    _mm256_storeu_ps(dz.as_mut_ptr().add(j), g);
+                    let a = acc.as_mut_ptr().add(j);
+                    _mm256_storeu_ps(a, _mm256_add_ps(_mm256_loadu_ps(a), g));
+                }
+            }
+            for j in full..f {
+                dz[j] = dy[j] * super::gelu_grad(z[j] + bias[j]);
+                acc[j] += dz[j];
+            }
+        }
+    }
 
     #[target_feature(enable = "avx512f")]
     pub(super) fn gelu_rows(z: &[f32], bias: &[f32], y: &mut [f32]) {
