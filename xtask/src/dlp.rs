@@ -574,8 +574,13 @@ pub struct DlpEvalArgs {
     /// the selection a pixel policy with few tokens would need, and how often an opaque
     /// particle lies within 2 × radius of the projected end effector, with all particles and
     /// with the K.
-    #[arg(long)]
+    #[arg(long, conflicts_with = "first")]
     pub topk: Option<usize>,
+    /// The same measures with only each image's first K particles: the K anchors of lowest
+    /// prior variance, which are the particles a DLP with M = K would encode (every particle's
+    /// attributes come from its own glimpse), as `train --first K` keeps them.
+    #[arg(long)]
+    pub first: Option<usize>,
 }
 
 /// A DLP keypoint coordinate in [-1, 1] as a pixel coordinate of an image of side `r`
@@ -654,6 +659,13 @@ pub fn dlp_eval(a: DlpEvalArgs) -> Result<()> {
     pin_threads();
     let dev = Device::Cpu;
     let (cfg, _vm, model) = load_model(&a.dlp, &dev)?;
+    for (flag, k) in [("--topk", a.topk), ("--first", a.first)] {
+        if let Some(k) = k
+            && !(1..=cfg.n_kp_enc).contains(&k)
+        {
+            bail!("{flag} {k}: {} has {} particles per image", a.dlp.display(), cfg.n_kp_enc);
+        }
+    }
     let datasets = open_all(&a.data)?;
     let refs: Vec<&Dataset> = datasets.iter().collect();
     let val: ImageSet = load_splits(&refs, cfg.image_size, a.seed)?.val;
@@ -726,6 +738,9 @@ pub fn dlp_eval(a: DlpEvalArgs) -> Result<()> {
         let m = cfg.n_kp_enc;
         // Per image, whether particle j is among its K of largest contribution.
         let mut in_topk = vec![false; on.len()];
+        if let Some(k) = a.first {
+            in_topk.iter_mut().enumerate().for_each(|(j, v)| *v = j % m < k);
+        }
         if let Some(k) = a.topk {
             let contrib = model.contributions(&o)?.flatten_all()?.to_vec1::<f32>()?;
             for b in 0..idx.len() {
@@ -755,7 +770,7 @@ pub fn dlp_eval(a: DlpEvalArgs) -> Result<()> {
             let to_px = |p: glam::Vec3| {
                 cams[rf.view].project(p, r as u32).map(|(col, row)| (row - 0.5, col - 0.5))
             };
-            if a.topk.is_some() {
+            if a.topk.is_some() || a.first.is_some() {
                 let ee = ds.read_f32("ee_pos", rf.episode, rf.step..rf.step + 1)?;
                 if let Some(at) = to_px(glam::Vec3::new(ee[0], ee[1], ee[2])) {
                     let near = |j: &usize| on[*j] > 0.5 && within_px(*j, at, 2.0 * a.radius);
@@ -912,9 +927,14 @@ pub fn dlp_eval(a: DlpEvalArgs) -> Result<()> {
         opaque as f64 / n.max(1) as f64,
         cfg.n_kp_enc
     );
-    if let Some(k) = a.topk {
+    let kept = match (a.topk, a.first) {
+        (Some(k), _) => Some(format!("each image's {k} particles of largest contribution")),
+        (_, Some(k)) => Some(format!("each image's first {k} particles (lowest prior variance)")),
+        _ => None,
+    };
+    if let Some(kept) = kept {
         println!(
-            "keeping each image's {k} particles of largest contribution: visible cubes covered within {} px {covered_topk}/{cubes} = {:.1}%; end effectors with an opaque particle within {} px: {ee_topk}/{ees} = {:.1}% (all {m} particles: {ee_all}/{ees} = {:.1}%)",
+            "keeping {kept}: visible cubes covered within {} px {covered_topk}/{cubes} = {:.1}%; end effectors with an opaque particle within {} px: {ee_topk}/{ees} = {:.1}% (all {m} particles: {ee_all}/{ees} = {:.1}%)",
             a.radius,
             share(covered_topk as f64, cubes as f64),
             2.0 * a.radius,

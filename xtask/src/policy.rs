@@ -70,8 +70,13 @@ pub struct TrainArgs {
     pub dlp: Option<PathBuf>,
     /// Keep only the K most opaque particles of each view (`--input dlp`; the original keeps
     /// all M). Fewer tokens, a cheaper step; the policy applies the same selection when it acts.
-    #[arg(long)]
+    #[arg(long, conflicts_with = "first")]
     pub topk: Option<usize>,
+    /// Keep only the first K particles of each view (`--input dlp`): the K anchors of lowest
+    /// prior variance, i.e. the particles the same DLP with M = K would encode (`dlp-eval
+    /// --first K` measures what they cover). Fewer tokens; the policy applies it when it acts.
+    #[arg(long)]
+    pub first: Option<usize>,
     /// Training seed (initialisation and batches; the original's 42 by default).
     #[arg(long)]
     pub seed: Option<u64>,
@@ -123,19 +128,23 @@ pub fn train(a: TrainArgs) -> Result<()> {
     // Ground truth: one view of K entities × F features. Particles: V views of M × 10.
     let (fields, dlp_source) = match a.input {
         Input::Gt => {
-            if a.topk.is_some() {
-                bail!("--topk selects DLP particles: it needs --input dlp");
+            if a.topk.is_some() || a.first.is_some() {
+                bail!("--topk and --first select DLP particles: they need --input dlp");
             }
             (WindowFields::ground_truth(), None)
         }
         Input::Dlp => {
             let (mut f, s) = crate::pixels::dlp_training_inputs(&ds, a.dlp.as_deref())?;
-            if let Some(k) = a.topk {
-                let [v, m, pf] = s.particles;
-                f.topk = Some(
-                    ec_diffusion::select::TopK::new(v, m, pf, k)
-                        .map_err(|e| anyhow::anyhow!("--topk {k}: {e}"))?,
-                );
+            let [v, m, pf] = s.particles;
+            use ec_diffusion::select::TopK;
+            for (flag, k, make) in [
+                ("--topk", a.topk, TopK::new as fn(_, _, _, _) -> _),
+                ("--first", a.first, TopK::first),
+            ] {
+                if let Some(k) = k {
+                    f.topk =
+                        Some(make(v, m, pf, k).map_err(|e| anyhow::anyhow!("{flag} {k}: {e}"))?);
+                }
             }
             (f, Some(s))
         }
@@ -178,7 +187,7 @@ pub fn train(a: TrainArgs) -> Result<()> {
             };
             (1, k, f)
         }
-        Some(s) => (s.particles[0], a.topk.unwrap_or(s.particles[1]), s.particles[2]),
+        Some(s) => (s.particles[0], a.topk.or(a.first).unwrap_or(s.particles[1]), s.particles[2]),
     };
     let ad = data.action_dim;
     let mut net_cfg = match a.preset {
@@ -635,6 +644,7 @@ mod tests {
             idle_tail: None,
             dlp: None,
             topk: None,
+            first: None,
             seed: None,
             batch: None,
             lr_decay_from: None,
@@ -831,6 +841,19 @@ mod tests {
         (args.input, args.dlp, args.topk) = (Input::Dlp, Some(model.clone()), Some(0));
         let e = train(args).err().map(|e| e.to_string()).unwrap_or_default();
         assert!(e.contains("--topk 0"), "{e}");
+        // First K: the leading 5 particles of each view, whatever their transparency.
+        let pol_f = tmp.path().join("policy-first5");
+        let mut args = train_args(&data, &pol_f, 2);
+        (args.input, args.preset, args.dlp) = (Input::Dlp, NetPreset::Tiny, Some(model.clone()));
+        args.first = Some(5);
+        train(args).expect("train dlp first-5");
+        let spec = PolicySpec::load(&pol_f).expect("spec");
+        assert_eq!(spec.fields.topk.map(|t| (t.keep, t.key)), Some((5, None)));
+        assert_eq!(spec.net.entities_per_view, 5);
+        let mut args = train_args(&data, &tmp.path().join("p-first25"), 2);
+        (args.input, args.dlp, args.first) = (Input::Dlp, Some(model.clone()), Some(25));
+        let e = train(args).err().map(|e| e.to_string()).unwrap_or_default();
+        assert!(e.contains("--first 25"), "{e}");
         // Another DLP (same config, other weights) is refused.
         let (cfg2, _, _) = ec_dlp::train::load_model(&model, &Device::Cpu).expect("load");
         let (vm2, _m2) = ec_dlp::train::new_model(&cfg2, 7, &Device::Cpu).expect("model");

@@ -4,6 +4,11 @@
 //! on a CPU (the token count is `H · (1 + V·K)`), and the cubes are among the most opaque
 //! particles. The selection is a deterministic function of one frame's particles, applied
 //! alike to the training windows and to the observations and goals at evaluation.
+//!
+//! The other selection, [`TopK::first`], keeps each view's first K particles. The DLP lists
+//! its particles by ascending variance of their prior proposals, and every particle's
+//! attributes come from its own glimpse, so the first K are the particles that the same DLP
+//! with M = K anchors would encode: a smaller M without training another DLP.
 
 use serde::{Deserialize, Serialize};
 
@@ -14,8 +19,10 @@ pub struct TopK {
     pub particles: usize,
     pub features: usize,
     pub keep: usize,
-    /// Index of the ranking feature (the transparency: `features − 1`).
-    pub key: usize,
+    /// Index of the ranking feature (the transparency: `features − 1`); `None` keeps the
+    /// first `keep` particles of each view as they come.
+    #[serde(default)]
+    pub key: Option<usize>,
 }
 
 impl TopK {
@@ -26,7 +33,20 @@ impl TopK {
         features: usize,
         keep: usize,
     ) -> Result<Self, String> {
-        let t = Self { views, particles, features, keep, key: features.saturating_sub(1) };
+        let t = Self { views, particles, features, keep, key: Some(features.saturating_sub(1)) };
+        t.validate()?;
+        Ok(t)
+    }
+
+    /// Keeps the first `keep` particles of each view, in order (for DLP particles: the
+    /// `keep` anchors of lowest prior variance).
+    pub fn first(
+        views: usize,
+        particles: usize,
+        features: usize,
+        keep: usize,
+    ) -> Result<Self, String> {
+        let t = Self { views, particles, features, keep, key: None };
         t.validate()?;
         Ok(t)
     }
@@ -44,8 +64,10 @@ impl TopK {
                 self.particles, self.keep
             ));
         }
-        if self.key >= self.features {
-            return Err(format!("top-k: key feature {} ≥ {} features", self.key, self.features));
+        if let Some(key) = self.key
+            && key >= self.features
+        {
+            return Err(format!("top-k: key feature {key} ≥ {} features", self.features));
         }
         Ok(())
     }
@@ -61,7 +83,8 @@ impl TopK {
     }
 
     /// Rows `[N, V·M·F]` → `[N, V·K·F]`: in each view, the `keep` particles with the largest key
-    /// (ties and NaN by `f32::total_cmp`, then the lower index), in their original order.
+    /// (ties and NaN by `f32::total_cmp`, then the lower index), or the first `keep` without a
+    /// key, in their original order.
     ///
     /// # Panics
     /// If `rows.len()` is not a multiple of [`TopK::input_dim`].
@@ -78,9 +101,11 @@ impl TopK {
         for view in rows.chunks_exact(m * f) {
             idx.clear();
             idx.extend(0..m);
-            idx.sort_by(|&a, &b| {
-                view[b * f + self.key].total_cmp(&view[a * f + self.key]).then(a.cmp(&b))
-            });
+            if let Some(key) = self.key {
+                idx.sort_by(|&a, &b| {
+                    view[b * f + key].total_cmp(&view[a * f + key]).then(a.cmp(&b))
+                });
+            }
             idx.truncate(self.keep);
             idx.sort_unstable();
             for &i in &idx {
@@ -126,6 +151,23 @@ mod tests {
         };
         assert_eq!(set(&a), set(&b));
         assert_eq!(set(&a), [1, 3, 4]);
+    }
+
+    #[test]
+    fn first_keeps_the_leading_particles_of_each_view() {
+        // 1 row × 2 views × 3 particles × 2 features [id, key]: the keys do not matter.
+        let t = TopK::first(2, 3, 2, 2).expect("valid");
+        let rows = [0.0, 0.1, 1.0, 0.9, 2.0, 0.95, 3.0, 0.9, 4.0, 0.1, 5.0, 0.2];
+        let ids: Vec<f32> = t.apply(&rows).chunks(2).map(|p| p[0]).collect();
+        assert_eq!(ids, [0.0, 1.0, 3.0, 4.0]);
+        assert!(TopK::first(2, 3, 2, 4).is_err());
+    }
+
+    #[test]
+    fn policies_written_before_the_first_k_selection_still_load() {
+        let old = r#"{"views":2,"particles":24,"features":10,"keep":8,"key":9}"#;
+        let t: TopK = serde_json::from_str(old).expect("parses");
+        assert_eq!(t, TopK::new(2, 24, 10, 8).expect("valid"));
     }
 
     #[test]
