@@ -195,8 +195,24 @@ impl Geom {
                         let dst = &mut x[(c * self.h + y) * self.w..][..self.w];
                         let base = lo * self.s + j - self.p;
                         let src = &row[oy * self.wo + lo..oy * self.wo + hi];
-                        for (d, v) in dst[base..].iter_mut().step_by(self.s).zip(src) {
-                            *d += v;
+                        // The same sums in the same order as the general arm; `step_by` keeps
+                        // the compiler from vectorising stride 1 (a sixth of a DLP step).
+                        match self.s {
+                            1 => {
+                                for (d, v) in dst[base..base + src.len()].iter_mut().zip(src) {
+                                    *d += v;
+                                }
+                            }
+                            2 => {
+                                for (t, v) in src.iter().enumerate() {
+                                    dst[base + 2 * t] += v;
+                                }
+                            }
+                            s => {
+                                for (d, v) in dst[base..].iter_mut().step_by(s).zip(src) {
+                                    *d += v;
+                                }
+                            }
                         }
                     }
                 }
