@@ -162,8 +162,8 @@ impl Geom {
                         match self.s {
                             1 => dst[lo..hi].copy_from_slice(&src[base..base + hi - lo]),
                             2 => {
-                                for (t, d) in dst[lo..hi].iter_mut().enumerate() {
-                                    *d = src[base + 2 * t];
+                                for (d, pair) in dst[lo..hi].iter_mut().zip(src[base..].chunks(2)) {
+                                    *d = pair[0];
                                 }
                             }
                             s => {
@@ -204,8 +204,8 @@ impl Geom {
                                 }
                             }
                             2 => {
-                                for (t, v) in src.iter().enumerate() {
-                                    dst[base + 2 * t] += v;
+                                for (pair, v) in dst[base..].chunks_mut(2).zip(src) {
+                                    pair[0] += v;
                                 }
                             }
                             s => {
