@@ -702,7 +702,7 @@ pub fn dlp_eval(a: DlpEvalArgs) -> Result<()> {
     let (mut miss_transparent, mut miss_crowded) = (0usize, 0usize);
     // Particles with transparency > 0.5, of all: whether transparency can select particles.
     let (mut opaque, mut particles) = (0usize, 0usize);
-    // With --topk: cubes covered by the K particles of largest contribution; end effectors
+    // With --topk or --first: cubes covered by the K kept particles; end effectors
     // in the image, and those with an opaque particle near them (all particles, the K).
     let (mut covered_topk, mut ees, mut ee_all, mut ee_topk) = (0usize, 0usize, 0usize, 0usize);
     let t0 = Instant::now();
