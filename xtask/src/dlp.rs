@@ -704,7 +704,8 @@ pub fn dlp_eval(a: DlpEvalArgs) -> Result<()> {
     let (mut opaque, mut particles) = (0usize, 0usize);
     // With --topk or --first: cubes covered by the K kept particles; end effectors
     // in the image, and those with an opaque particle near them (all particles, the K).
-    let (mut covered_topk, mut ees, mut ee_all, mut ee_topk) = (0usize, 0usize, 0usize, 0usize);
+    let (mut covered_selected, mut ees, mut ee_all, mut ee_selected) =
+        (0usize, 0usize, 0usize, 0usize);
     let t0 = Instant::now();
     for idx in picks.chunks(32) {
         let x = val.batch(idx, &dev)?;
@@ -737,9 +738,9 @@ pub fn dlp_eval(a: DlpEvalArgs) -> Result<()> {
         let drawn = |j: usize| (drawn_px[2 * j], drawn_px[2 * j + 1]);
         let m = cfg.n_kp_enc;
         // Per image, whether particle j is among its K of largest contribution.
-        let mut in_topk = vec![false; on.len()];
+        let mut selected = vec![false; on.len()];
         if let Some(k) = a.first {
-            in_topk.iter_mut().enumerate().for_each(|(j, v)| *v = j % m < k);
+            selected.iter_mut().enumerate().for_each(|(j, v)| *v = j % m < k);
         }
         if let Some(k) = a.topk {
             let contrib = model.contributions(&o)?.flatten_all()?.to_vec1::<f32>()?;
@@ -747,7 +748,7 @@ pub fn dlp_eval(a: DlpEvalArgs) -> Result<()> {
                 let mut order: Vec<usize> = (b * m..(b + 1) * m).collect();
                 order.sort_by(|&p, &q| contrib[q].total_cmp(&contrib[p]));
                 for &j in order.iter().take(k) {
-                    in_topk[j] = true;
+                    selected[j] = true;
                 }
             }
         }
@@ -776,7 +777,8 @@ pub fn dlp_eval(a: DlpEvalArgs) -> Result<()> {
                     let near = |j: &usize| on[*j] > 0.5 && within_px(*j, at, 2.0 * a.radius);
                     ees += 1;
                     ee_all += usize::from((b * m..(b + 1) * m).any(|j| near(&j)));
-                    ee_topk += usize::from((b * m..(b + 1) * m).any(|j| in_topk[j] && near(&j)));
+                    ee_selected +=
+                        usize::from((b * m..(b + 1) * m).any(|j| selected[j] && near(&j)));
                 }
             }
             let centres: Vec<Option<(f32, f32)>> = poses
@@ -842,9 +844,9 @@ pub fn dlp_eval(a: DlpEvalArgs) -> Result<()> {
                     })
                     .fold(f32::INFINITY, f32::min);
                 covered_drawn += usize::from(drawn_d <= a.radius);
-                covered_topk += usize::from(
+                covered_selected += usize::from(
                     (b * m..(b + 1) * m)
-                        .any(|j| in_topk[j] && on[j] > 0.5 && within_px(j, (row, col), a.radius)),
+                        .any(|j| selected[j] && on[j] > 0.5 && within_px(j, (row, col), a.radius)),
                 );
                 let d = hit.map_or(f32::INFINITY, |(dy, dx)| dy.hypot(dx));
                 // In range: the colour lookup above errs otherwise.
@@ -934,11 +936,11 @@ pub fn dlp_eval(a: DlpEvalArgs) -> Result<()> {
     };
     if let Some(kept) = kept {
         println!(
-            "keeping {kept}: visible cubes covered within {} px {covered_topk}/{cubes} = {:.1}%; end effectors with an opaque particle within {} px: {ee_topk}/{ees} = {:.1}% (all {m} particles: {ee_all}/{ees} = {:.1}%)",
+            "keeping {kept}: visible cubes covered within {} px {covered_selected}/{cubes} = {:.1}%; end effectors with an opaque particle within {} px: {ee_selected}/{ees} = {:.1}% (all {m} particles: {ee_all}/{ees} = {:.1}%)",
             a.radius,
-            share(covered_topk as f64, cubes as f64),
+            share(covered_selected as f64, cubes as f64),
             2.0 * a.radius,
-            share(ee_topk as f64, ees as f64),
+            share(ee_selected as f64, ees as f64),
             share(ee_all as f64, ees as f64),
             m = cfg.n_kp_enc
         );

@@ -137,14 +137,14 @@ pub fn train(a: TrainArgs) -> Result<()> {
             let (mut f, s) = crate::pixels::dlp_training_inputs(&ds, a.dlp.as_deref())?;
             let [v, m, pf] = s.particles;
             use ec_diffusion::select::TopK;
-            for (flag, k, make) in [
-                ("--topk", a.topk, TopK::new as fn(_, _, _, _) -> _),
-                ("--first", a.first, TopK::first),
-            ] {
-                if let Some(k) = k {
-                    f.topk =
-                        Some(make(v, m, pf, k).map_err(|e| anyhow::anyhow!("{flag} {k}: {e}"))?);
-                }
+            // clap refuses both at once.
+            let chosen = match (a.topk, a.first) {
+                (Some(k), _) => Some(("--topk", k, TopK::new(v, m, pf, k))),
+                (_, Some(k)) => Some(("--first", k, TopK::first(v, m, pf, k))),
+                _ => None,
+            };
+            if let Some((flag, k, t)) = chosen {
+                f.topk = Some(t.map_err(|e| anyhow::anyhow!("{flag} {k}: {e}"))?);
             }
             (f, Some(s))
         }

@@ -1,6 +1,24 @@
 //! `exp` and `erf` for f32 without libm calls: scalar versions for tails and CPUs without
 //! vector units, 16-lane AVX-512 versions ([`x16`]) and 8-lane AVX2 + FMA versions ([`x8`],
-//! for CPUs without AVX-512) for the hot loops.
+//! for CPUs without AVX-512) for the hot loops. Every version evaluates the same constants
+//! below, in the same order.
+
+/// Cody–Waite split of ln 2 for the reduction `x = n·ln2 + r`.
+const LN2_HI: f32 = 0.693_359_4;
+const LN2_LO: f32 = -2.121_944_4e-4;
+/// The range [`exp`] clamps its argument to.
+const EXP_MIN: f32 = -87.3;
+const EXP_MAX: f32 = 88.3;
+/// Taylor coefficients 1/k! of `e^r` for k = 6 … 0, highest first (Horner).
+const EXP_POLY: [f32; 7] = [1.0 / 720.0, 1.0 / 120.0, 1.0 / 24.0, 1.0 / 6.0, 0.5, 1.0, 1.0];
+/// Abramowitz & Stegun 7.1.26: `t = 1/(1 + P·|x|)`, `erf ≈ 1 − t·(a₁ + t·(… + t·a₅))·e^(−x²)`;
+/// the a's highest first (a₅ … a₁).
+const ERF_P: f32 = 0.327_591_1;
+const ERF_POLY: [f32; 5] = [1.061_405_4, -1.453_152_1, 1.421_413_8, -0.284_496_74, 0.254_829_6];
+/// Below this |x| the form above cancels (1 − ≈1) and the Maclaurin series of
+/// `erf(x)·√π/(2x)` in x², highest first, is used instead (exact to f32 there).
+const ERF_SERIES_BELOW: f32 = 0.5;
+const ERF_SERIES: [f32; 6] = [-1.0 / 1320.0, 1.0 / 216.0, -1.0 / 42.0, 1.0 / 10.0, -1.0 / 3.0, 1.0];
 
 /// `e^x` for f32, relative error below 2e-7 on [−87, 88]; 0 below, +∞-free above (clamped).
 ///
@@ -8,16 +26,10 @@
 /// and `2^n` built from the exponent bits.
 #[inline(always)]
 pub(crate) fn exp(x: f32) -> f32 {
-    const LN2_HI: f32 = 0.693_359_4;
-    const LN2_LO: f32 = -2.121_944_4e-4;
-    let x = x.clamp(-87.3, 88.3);
+    let x = x.clamp(EXP_MIN, EXP_MAX);
     let n = round(x * std::f32::consts::LOG2_E);
     let r = (x - n * LN2_HI) - n * LN2_LO;
-    // Taylor coefficients 1/k! up to k = 6 (Horner).
-    let p = 1.0
-        + r * (1.0
-            + r * (0.5
-                + r * (1.0 / 6.0 + r * (1.0 / 24.0 + r * (1.0 / 120.0 + r * (1.0 / 720.0))))));
+    let p = EXP_POLY[1..].iter().fold(EXP_POLY[0], |p, &c| p * r + c);
     // 2^n for n in [−126, 127]: the biased exponent.
     let bits = ((n as i32 + 127).clamp(0, 255) as u32) << 23;
     p * f32::from_bits(bits)
@@ -48,26 +60,27 @@ pub(crate) fn has_avx2_fma() -> bool {
 /// rounding of f32 arithmetic).
 #[inline(always)]
 pub(crate) fn erf(x: f32) -> f32 {
-    const P: f32 = 0.327_591_1;
-    const A: [f32; 5] = [0.254_829_6, -0.284_496_74, 1.421_413_8, -1.453_152_1, 1.061_405_4];
     let ax = x.abs();
-    let t = 1.0 / (1.0 + P * ax);
-    let poly = t * (A[0] + t * (A[1] + t * (A[2] + t * (A[3] + t * A[4]))));
+    let t = 1.0 / (1.0 + ERF_P * ax);
+    let poly = t * ERF_POLY[1..].iter().fold(ERF_POLY[0], |p, &c| p * t + c);
     let y = (1.0 - poly * exp(-ax * ax)).copysign(x);
-    // Near 0 the form above cancels (1 − ≈1); the Maclaurin series is exact to f32 there.
+    // ERF_SERIES, written out: its innermost term divides by 1320 where the vector versions
+    // multiply by −1/1320 (a last-bit difference kept so that this path's results stay put).
     let x2 = x * x;
     let series = std::f32::consts::FRAC_2_SQRT_PI
         * x
         * (1.0
             + x2 * (-1.0 / 3.0
                 + x2 * (1.0 / 10.0 + x2 * (-1.0 / 42.0 + x2 * (1.0 / 216.0 - x2 / 1320.0)))));
-    if ax < 0.5 { series } else { y }
+    if ax < ERF_SERIES_BELOW { series } else { y }
 }
 
 /// 16-lane AVX-512 versions of [`exp`], [`erf`] and the GELU value and derivative, the same
 /// formulas with fused multiply-adds (results agree with the scalar ones to a few ulp).
 #[cfg(target_arch = "x86_64")]
 pub(crate) mod x16 {
+    use super::{ERF_P, ERF_POLY, ERF_SERIES, ERF_SERIES_BELOW, EXP_MAX, EXP_MIN, EXP_POLY};
+    use super::{LN2_HI, LN2_LO};
     use std::arch::x86_64::*;
 
     /// The lanes of a 16-wide block starting at column `j` of a row of `len` columns: all 16,
@@ -81,15 +94,15 @@ pub(crate) mod x16 {
     #[inline]
     #[target_feature(enable = "avx512f")]
     pub(crate) fn exp(x: __m512) -> __m512 {
-        let x = _mm512_min_ps(_mm512_max_ps(x, _mm512_set1_ps(-87.3)), _mm512_set1_ps(88.3));
+        let x = _mm512_min_ps(_mm512_max_ps(x, _mm512_set1_ps(EXP_MIN)), _mm512_set1_ps(EXP_MAX));
         let n = _mm512_roundscale_ps::<0x08>(_mm512_mul_ps(
             x,
             _mm512_set1_ps(std::f32::consts::LOG2_E),
         ));
-        let r = _mm512_fnmadd_ps(n, _mm512_set1_ps(0.693_359_4), x);
-        let r = _mm512_fnmadd_ps(n, _mm512_set1_ps(-2.121_944_4e-4), r);
-        let mut p = _mm512_set1_ps(1.0 / 720.0);
-        for c in [1.0 / 120.0, 1.0 / 24.0, 1.0 / 6.0, 0.5, 1.0, 1.0] {
+        let r = _mm512_fnmadd_ps(n, _mm512_set1_ps(LN2_HI), x);
+        let r = _mm512_fnmadd_ps(n, _mm512_set1_ps(LN2_LO), r);
+        let mut p = _mm512_set1_ps(EXP_POLY[0]);
+        for &c in &EXP_POLY[1..] {
             p = _mm512_fmadd_ps(p, r, _mm512_set1_ps(c));
         }
         let e = _mm512_add_epi32(_mm512_cvtps_epi32(n), _mm512_set1_epi32(127));
@@ -105,9 +118,9 @@ pub(crate) mod x16 {
         let xi = _mm512_castps_si512(x);
         let ax = _mm512_castsi512_ps(_mm512_andnot_si512(sign, xi));
         let one = _mm512_set1_ps(1.0);
-        let t = _mm512_div_ps(one, _mm512_fmadd_ps(_mm512_set1_ps(0.327_591_1), ax, one));
-        let mut poly = _mm512_set1_ps(1.061_405_4);
-        for c in [-1.453_152_1, 1.421_413_8, -0.284_496_74, 0.254_829_6] {
+        let t = _mm512_div_ps(one, _mm512_fmadd_ps(_mm512_set1_ps(ERF_P), ax, one));
+        let mut poly = _mm512_set1_ps(ERF_POLY[0]);
+        for &c in &ERF_POLY[1..] {
             poly = _mm512_fmadd_ps(poly, t, _mm512_set1_ps(c));
         }
         poly = _mm512_mul_ps(poly, t);
@@ -118,13 +131,13 @@ pub(crate) mod x16 {
             _mm512_and_si512(sign, xi),
         ));
         let x2 = _mm512_mul_ps(x, x);
-        let mut s = _mm512_set1_ps(-1.0 / 1320.0);
-        for c in [1.0 / 216.0, -1.0 / 42.0, 1.0 / 10.0, -1.0 / 3.0, 1.0] {
+        let mut s = _mm512_set1_ps(ERF_SERIES[0]);
+        for &c in &ERF_SERIES[1..] {
             s = _mm512_fmadd_ps(s, x2, _mm512_set1_ps(c));
         }
         let series =
             _mm512_mul_ps(_mm512_mul_ps(s, x), _mm512_set1_ps(std::f32::consts::FRAC_2_SQRT_PI));
-        let small = _mm512_cmp_ps_mask::<_CMP_LT_OQ>(ax, _mm512_set1_ps(0.5));
+        let small = _mm512_cmp_ps_mask::<_CMP_LT_OQ>(ax, _mm512_set1_ps(ERF_SERIES_BELOW));
         _mm512_mask_blend_ps(small, y, series)
     }
 
@@ -153,17 +166,19 @@ pub(crate) mod x16 {
 /// scalar ones to a few ulp). Callers handle row tails with the scalar versions.
 #[cfg(target_arch = "x86_64")]
 pub(crate) mod x8 {
+    use super::{ERF_P, ERF_POLY, ERF_SERIES, ERF_SERIES_BELOW, EXP_MAX, EXP_MIN, EXP_POLY};
+    use super::{LN2_HI, LN2_LO};
     use std::arch::x86_64::*;
 
     #[inline]
     #[target_feature(enable = "avx2,fma")]
     pub(crate) fn exp(x: __m256) -> __m256 {
-        let x = _mm256_min_ps(_mm256_max_ps(x, _mm256_set1_ps(-87.3)), _mm256_set1_ps(88.3));
+        let x = _mm256_min_ps(_mm256_max_ps(x, _mm256_set1_ps(EXP_MIN)), _mm256_set1_ps(EXP_MAX));
         let n = _mm256_round_ps::<0x08>(_mm256_mul_ps(x, _mm256_set1_ps(std::f32::consts::LOG2_E)));
-        let r = _mm256_fnmadd_ps(n, _mm256_set1_ps(0.693_359_4), x);
-        let r = _mm256_fnmadd_ps(n, _mm256_set1_ps(-2.121_944_4e-4), r);
-        let mut p = _mm256_set1_ps(1.0 / 720.0);
-        for c in [1.0 / 120.0, 1.0 / 24.0, 1.0 / 6.0, 0.5, 1.0, 1.0] {
+        let r = _mm256_fnmadd_ps(n, _mm256_set1_ps(LN2_HI), x);
+        let r = _mm256_fnmadd_ps(n, _mm256_set1_ps(LN2_LO), r);
+        let mut p = _mm256_set1_ps(EXP_POLY[0]);
+        for &c in &EXP_POLY[1..] {
             p = _mm256_fmadd_ps(p, r, _mm256_set1_ps(c));
         }
         let e = _mm256_add_epi32(_mm256_cvtps_epi32(n), _mm256_set1_epi32(127));
@@ -178,9 +193,9 @@ pub(crate) mod x8 {
         let sign = _mm256_set1_ps(-0.0);
         let ax = _mm256_andnot_ps(sign, x);
         let one = _mm256_set1_ps(1.0);
-        let t = _mm256_div_ps(one, _mm256_fmadd_ps(_mm256_set1_ps(0.327_591_1), ax, one));
-        let mut poly = _mm256_set1_ps(1.061_405_4);
-        for c in [-1.453_152_1, 1.421_413_8, -0.284_496_74, 0.254_829_6] {
+        let t = _mm256_div_ps(one, _mm256_fmadd_ps(_mm256_set1_ps(ERF_P), ax, one));
+        let mut poly = _mm256_set1_ps(ERF_POLY[0]);
+        for &c in &ERF_POLY[1..] {
             poly = _mm256_fmadd_ps(poly, t, _mm256_set1_ps(c));
         }
         poly = _mm256_mul_ps(poly, t);
@@ -188,13 +203,13 @@ pub(crate) mod x8 {
         let y = _mm256_fnmadd_ps(poly, e, one); // 1 − poly·e, ≥ 0
         let y = _mm256_or_ps(y, _mm256_and_ps(sign, x));
         let x2 = _mm256_mul_ps(x, x);
-        let mut s = _mm256_set1_ps(-1.0 / 1320.0);
-        for c in [1.0 / 216.0, -1.0 / 42.0, 1.0 / 10.0, -1.0 / 3.0, 1.0] {
+        let mut s = _mm256_set1_ps(ERF_SERIES[0]);
+        for &c in &ERF_SERIES[1..] {
             s = _mm256_fmadd_ps(s, x2, _mm256_set1_ps(c));
         }
         let series =
             _mm256_mul_ps(_mm256_mul_ps(s, x), _mm256_set1_ps(std::f32::consts::FRAC_2_SQRT_PI));
-        let small = _mm256_cmp_ps::<_CMP_LT_OQ>(ax, _mm256_set1_ps(0.5));
+        let small = _mm256_cmp_ps::<_CMP_LT_OQ>(ax, _mm256_set1_ps(ERF_SERIES_BELOW));
         _mm256_blendv_ps(y, series, small)
     }
 

@@ -39,6 +39,11 @@ fn gelu_rows(z: &[f32], bias: &[f32], y: &mut [f32]) {
         // SAFETY: AVX2 and FMA detected.
         return unsafe { wide::gelu_rows_x8(z, bias, y) };
     }
+    gelu_rows_scalar(z, bias, y);
+}
+
+/// [`gelu_rows`] without vector units (and the 8-lane version's row tails).
+fn gelu_rows_scalar(z: &[f32], bias: &[f32], y: &mut [f32]) {
     let f = bias.len();
     for (y, z) in y.chunks_exact_mut(f).zip(z.chunks_exact(f)) {
         for ((y, z), b) in y.iter_mut().zip(z).zip(bias) {
@@ -59,6 +64,11 @@ fn gelu_grad_rows(z: &[f32], bias: &[f32], dy: &[f32], dz: &mut [f32], acc: &mut
         // SAFETY: AVX2 and FMA detected.
         return unsafe { wide::gelu_grad_rows_x8(z, bias, dy, dz, acc) };
     }
+    gelu_grad_rows_scalar(z, bias, dy, dz, acc);
+}
+
+/// [`gelu_grad_rows`] without vector units (and the 8-lane version's row tails).
+fn gelu_grad_rows_scalar(z: &[f32], bias: &[f32], dy: &[f32], dz: &mut [f32], acc: &mut [f32]) {
     let f = bias.len();
     for ((dz, z), dy) in dz.chunks_exact_mut(f).zip(z.chunks_exact(f)).zip(dy.chunks_exact(f)) {
         for ((((dz, z), dy), b), acc) in dz.iter_mut().zip(z).zip(dy).zip(bias).zip(acc.iter_mut())
@@ -76,7 +86,7 @@ mod wide {
 
     use x16::lanes as mask;
 
-    /// [`gelu_rows`] on 8 lanes; each row's last `f % 8` columns take the scalar formula.
+    /// [`gelu_rows`] on 8 lanes; each row's last `f % 8` columns take the scalar version.
     #[target_feature(enable = "avx2,fma")]
     pub(super) fn gelu_rows_x8(z: &[f32], bias: &[f32], y: &mut [f32]) {
         let f = bias.len();
@@ -92,8 +102,8 @@ mod wide {
                     _mm256_storeu_ps(y.as_mut_ptr().add(j), x8::gelu_and_grad(u).0);
                 }
             }
-            for j in full..f {
-                y[j] = super::gelu(z[j] + bias[j]);
+            if full < f {
+                super::gelu_rows_scalar(&z[full..], &bias[full..], &mut y[full..]);
             }
         }
     }
@@ -124,10 +134,17 @@ mod wide {
                     _mm256_storeu_ps(a, _mm256_add_ps(_mm256_loadu_ps(a), g));
                 }
             }
-            for j in full..f {
-                dz[j] = dy[j] * super::gelu_grad(z[j] + bias[j]);
-                acc[j] += dz[j];
+            let tail = full..f;
+            if tail.is_empty() {
+                continue;
             }
+            super::gelu_grad_rows_scalar(
+                &z[tail.clone()],
+                &bias[tail.clone()],
+                &dy[tail.clone()],
+                &mut dz[tail.clone()],
+                &mut acc[tail],
+            );
         }
     }
 
