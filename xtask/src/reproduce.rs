@@ -35,7 +35,8 @@ const RESULTS_FILE: &str = "results.json";
 pub enum Preset {
     /// The whole pipeline at toy sizes, minutes on 2 cores (CI): plumbing, not quality.
     Smoke,
-    /// PushCube 1 and 2 cubes from pixels, about an hour on 2 cores (default).
+    /// PushCube 1 and 2 cubes from pixels with the settings measured to work on a 2-core CPU
+    /// (default; about 10 hours there, resumable: docs/ARCHITECTURE.md, "Presets").
     Quick,
     /// The paper's PushCube and PushT tables (1/2/3 objects) at CPU scale (overnight).
     Cpu,
@@ -92,6 +93,16 @@ pub struct ReproduceArgs {
     pub seeds: Option<usize>,
 }
 
+/// A size that depends on the object count: entry n − 1, the last entry for more objects.
+#[derive(Debug, Clone, Serialize)]
+struct PerCount(&'static [usize]);
+
+impl PerCount {
+    fn at(&self, n: usize) -> usize {
+        self.0[n.saturating_sub(1).min(self.0.len() - 1)]
+    }
+}
+
 /// Every size of a run.
 #[derive(Debug, Clone, Serialize)]
 struct Sizes {
@@ -102,13 +113,23 @@ struct Sizes {
     /// Episode length override (toy runs); `None`: the paper's per object count.
     episode_len: Option<usize>,
     image_res: usize,
+    /// Object counts of the random-policy images the DLP learns from (`None`: the evaluated
+    /// ones), and their episode length (`None`: as the demonstrations').
+    random_objects: Option<Vec<usize>>,
+    random_episode_len: Option<usize>,
     random_episodes: usize,
     dlp_preset: &'static str,
     dlp_epochs: usize,
     dlp_batch: Option<usize>,
-    demos: usize,
+    /// `train-dlp --warmup-steps W --noisy-steps N` (`None`: the original's epoch schedule).
+    dlp_schedule: Option<(usize, usize)>,
+    demos: PerCount,
     net: NetPreset,
-    train_steps: usize,
+    train_steps: PerCount,
+    /// Policy micro-batch (`None`: the original's 32); two of them make an optimiser step.
+    train_batch: Option<usize>,
+    /// `train --first K`: the DLP policy keeps each view's first K particles (`None`: all).
+    first: Option<PerCount>,
     /// Policy learning rate (`None`: the original's 8e-5) and `--idle-tail` (`None`: every
     /// window). The CPU presets use 6e-4 and 3: on ground-truth PushCube (1 cube) that leaves
     /// the loss plateau at ~11k steps instead of ~14k and reaches 1.00 / 0.98 success at 24k
@@ -130,13 +151,18 @@ fn sizes(p: Preset) -> Sizes {
             seeds: 1,
             episode_len: Some(8),
             image_res: 64,
+            random_objects: None,
+            random_episode_len: None,
             random_episodes: 6,
             dlp_preset: "cpu",
             dlp_epochs: 1,
             dlp_batch: Some(8),
-            demos: 6,
+            dlp_schedule: None,
+            demos: PerCount(&[6]),
             net: NetPreset::Tiny,
-            train_steps: 20,
+            train_steps: PerCount(&[20]),
+            train_batch: None,
+            first: Some(PerCount(&[12])),
             train_lr: None,
             idle_tail: None,
             eval_episodes: 4,
@@ -144,6 +170,10 @@ fn sizes(p: Preset) -> Sizes {
             ddim: Some(2),
             gifs: 1,
         },
+        // The settings measured to work on this 2-core machine (docs/ARCHITECTURE.md, "From
+        // pixels"): the DLP of `runs/dlp-app3` (random images of 3–6 cubes, 6 epochs with a
+        // 500 + 1,500-step schedule), 500 / 2,000 demonstrations, and a cpu-net policy on each
+        // view's first 12 / 16 particles with micro-batch 16, lr 6e-4 and idle tail 3.
         Preset::Quick => Sizes {
             tasks: vec![Task::PushCube],
             objects: vec![1, 2],
@@ -151,18 +181,23 @@ fn sizes(p: Preset) -> Sizes {
             seeds: 1,
             episode_len: None,
             image_res: 64,
-            random_episodes: 60,
+            random_objects: Some(vec![3, 4, 5, 6]),
+            random_episode_len: Some(30),
+            random_episodes: 100,
             dlp_preset: "cpu",
-            dlp_epochs: 1,
+            dlp_epochs: 6,
             dlp_batch: None,
-            demos: 150,
+            dlp_schedule: Some((500, 1500)),
+            demos: PerCount(&[500, 2000]),
             net: NetPreset::Cpu,
-            train_steps: 500,
+            train_steps: PerCount(&[24_000]),
+            train_batch: Some(16),
+            first: Some(PerCount(&[12, 16])),
             train_lr: Some(6e-4),
             idle_tail: Some(3),
             eval_episodes: 96,
             eval_batch: 16,
-            ddim: Some(3),
+            ddim: None,
             gifs: 2,
         },
         Preset::Cpu => Sizes {
@@ -172,13 +207,18 @@ fn sizes(p: Preset) -> Sizes {
             seeds: 3,
             episode_len: None,
             image_res: 64,
+            random_objects: None,
+            random_episode_len: None,
             random_episodes: 300,
             dlp_preset: "cpu",
             dlp_epochs: 10,
             dlp_batch: None,
-            demos: 1000,
+            dlp_schedule: None,
+            demos: PerCount(&[1000]),
             net: NetPreset::Cpu,
-            train_steps: 30_000,
+            train_steps: PerCount(&[30_000]),
+            train_batch: None,
+            first: None,
             train_lr: Some(6e-4),
             idle_tail: Some(3),
             eval_episodes: 96,
@@ -193,13 +233,18 @@ fn sizes(p: Preset) -> Sizes {
             seeds: 5,
             episode_len: None,
             image_res: 128,
+            random_objects: None,
+            random_episode_len: None,
             random_episodes: 1000,
             dlp_preset: "paper",
             dlp_epochs: 60,
             dlp_batch: None,
-            demos: 2000,
+            dlp_schedule: None,
+            demos: PerCount(&[2000]),
             net: NetPreset::Paper,
-            train_steps: 500_000,
+            train_steps: PerCount(&[500_000]),
+            train_batch: None,
+            first: None,
             train_lr: None,
             idle_tail: None,
             eval_episodes: 96,
@@ -210,21 +255,24 @@ fn sizes(p: Preset) -> Sizes {
     }
 }
 
-/// Seconds per unit of work on this 2-core machine, measured while it was shared with other
-/// jobs (smoke preset, the first stages of quick, a cpu-net DLP policy at 121 tokens: 2.3 s per
-/// optimiser step); estimates only, for the plan and the progress display.
+/// Seconds per unit of work on this 2-core machine (AVX2 host, December 2026); estimates only,
+/// for the plan and the progress display.
 mod rate {
-    /// Environment step with rendering of two 64 px views (collection).
-    pub const COLLECT_STEP_IMAGES: f64 = 0.0015;
+    /// Environment step with rendering of two 64 px views (collection: 2,000 two-cube
+    /// episodes of 50 steps in 171 s).
+    pub const COLLECT_STEP_IMAGES: f64 = 0.0017;
     pub const COLLECT_STEP: f64 = 0.001;
-    /// One DLP training image (cpu preset, 64 px); the paper preset is ~8× dearer.
-    pub const DLP_IMAGE: f64 = 0.1;
-    /// One DLP encoding of an image (cpu preset).
-    pub const ENCODE_IMAGE: f64 = 0.025;
-    /// One policy optimiser step (batch 32 × 2) per token of the window, cpu net.
-    pub const TRAIN_STEP_TOKEN_CPU: f64 = 0.019;
-    pub const TRAIN_STEP_TOKEN_TINY: f64 = 0.0025;
-    pub const TRAIN_STEP_TOKEN_PAPER: f64 = 0.1;
+    /// One DLP training image (cpu preset, 64 px: 6 epochs of 22,320 images in 110 min); the
+    /// paper preset is ~8× dearer.
+    pub const DLP_IMAGE: f64 = 0.05;
+    /// One DLP encoding of an image (cpu preset: 155 images/s).
+    pub const ENCODE_IMAGE: f64 = 0.0065;
+    /// One token of one training window (an optimiser step is two micro-batches), cpu net:
+    /// 0.50 s per step of 2 × 16 windows of 125 tokens. Tiny and paper scaled from earlier
+    /// measurements.
+    pub const TRAIN_TOKEN_WINDOW_CPU: f64 = 1.25e-4;
+    pub const TRAIN_TOKEN_WINDOW_TINY: f64 = 1.6e-5;
+    pub const TRAIN_TOKEN_WINDOW_PAPER: f64 = 6.5e-4;
     /// One MPC environment step per sampler step per token (batch 16).
     pub const EVAL_STEP_TOKEN: f64 = 0.0002;
 }
@@ -245,12 +293,37 @@ struct Stage {
 
 #[derive(Debug, Clone)]
 enum Job {
-    RandomImages { cfg: PushEnvConfig, episodes: usize, res: usize },
-    Dlp { images: Vec<usize>, preset: &'static str, epochs: usize, batch: Option<usize> },
-    Demos { cfg: PushEnvConfig, episodes: usize, res: Option<usize> },
-    Encode { demos: usize, dlp: usize },
-    Train { data: usize, dlp: Option<usize>, method: Method, seed: usize },
-    Eval { policy: usize, cfg: PushEnvConfig, method: Method, seed: usize },
+    RandomImages {
+        cfg: PushEnvConfig,
+        episodes: usize,
+        res: usize,
+    },
+    Dlp {
+        images: Vec<usize>,
+    },
+    Demos {
+        cfg: PushEnvConfig,
+        episodes: usize,
+        res: Option<usize>,
+    },
+    Encode {
+        demos: usize,
+        dlp: usize,
+    },
+    Train {
+        data: usize,
+        dlp: Option<usize>,
+        method: Method,
+        seed: usize,
+        steps: usize,
+        first: Option<usize>,
+    },
+    Eval {
+        policy: usize,
+        cfg: PushEnvConfig,
+        method: Method,
+        seed: usize,
+    },
 }
 
 impl Stage {
@@ -275,14 +348,18 @@ fn env_cfg(task: Task, n: usize, s: &Sizes) -> PushEnvConfig {
     c
 }
 
-/// Tokens of one denoiser window: the action token plus every entity of every horizon step.
+/// Tokens of one denoiser window: at each of the 5 horizon steps, an action token and every
+/// entity.
 fn tokens(method: Method, cfg: &PushEnvConfig, s: &Sizes) -> f64 {
     let per_step = match method {
-        // Two views of the DLP preset's M particles.
-        Method::Dlp => 2 * ec_dlp::Config::preset(s.dlp_preset).map_or(24, |c| c.n_kp_enc),
+        // Two views of the DLP preset's M particles, or of the first K of them.
+        Method::Dlp => {
+            let m = ec_dlp::Config::preset(s.dlp_preset).map_or(24, |c| c.n_kp_enc);
+            2 * s.first.as_ref().map_or(m, |f| f.at(cfg.num_objects).min(m))
+        }
         Method::Gt => cfg.num_objects + 1,
     };
-    (1 + 5 * per_step) as f64
+    (5 * (1 + per_step)) as f64
 }
 
 fn build_plan(s: &Sizes) -> Vec<Stage> {
@@ -291,46 +368,57 @@ fn build_plan(s: &Sizes) -> Vec<Stage> {
     let dlp_on = s.methods.contains(&Method::Dlp);
     for &task in &s.tasks {
         let cfgs: Vec<PushEnvConfig> = s.objects.iter().map(|&n| env_cfg(task, n, s)).collect();
-        // DLP: one model per task, on random-policy images of every object count.
+        // DLP: one model per task, on random-policy images of every object count (or of the
+        // preset's).
         let dlp = if dlp_on {
+            let random_cfgs: Vec<PushEnvConfig> = match &s.random_objects {
+                Some(ns) => ns.iter().map(|&n| env_cfg(task, n, s)).collect(),
+                None => cfgs.clone(),
+            };
             let mut imgs = Vec::new();
-            for c in &cfgs {
+            let mut n_img = 0;
+            for mut c in random_cfgs {
+                if let Some(l) = s.random_episode_len {
+                    c.episode_len = l;
+                }
+                n_img += s.random_episodes * (c.episode_len + 1) * 2;
                 let steps = (s.random_episodes * c.episode_len) as f64;
                 st.push(Stage {
                     kind: "images",
-                    label: env_label(c),
+                    label: env_label(&c),
                     config: json!({"env": c, "policy": "random", "episodes": s.random_episodes, "res": s.image_res, "base_seed": 0}),
                     resumable: false,
                     est_secs: steps * rate::COLLECT_STEP_IMAGES,
-                    job: Job::RandomImages { cfg: c.clone(), episodes: s.random_episodes, res: s.image_res },
+                    job: Job::RandomImages { cfg: c, episodes: s.random_episodes, res: s.image_res },
                 });
                 imgs.push(st.len() - 1);
             }
-            let n_img: usize = cfgs.iter().map(|c| s.random_episodes * c.episode_len * 2).sum();
             let cost = if s.dlp_preset == "paper" { 8.0 } else { 1.0 };
             st.push(Stage {
                 kind: "dlp",
                 label: task.name().into(),
-                config: json!({"images": imgs.iter().map(|&i| hash_of(&st, i)).collect::<Vec<_>>(), "preset": s.dlp_preset, "dlp_config": ec_dlp::Config::preset(s.dlp_preset).ok(), "epochs": s.dlp_epochs, "batch": s.dlp_batch, "seed": 0}),
+                config: json!({"images": imgs.iter().map(|&i| hash_of(&st, i)).collect::<Vec<_>>(), "preset": s.dlp_preset, "dlp_config": ec_dlp::Config::preset(s.dlp_preset).ok(), "epochs": s.dlp_epochs, "batch": s.dlp_batch, "schedule": s.dlp_schedule, "seed": 0}),
                 resumable: true,
                 est_secs: (n_img * s.dlp_epochs) as f64 * 0.9 * rate::DLP_IMAGE * cost,
-                job: Job::Dlp { images: imgs, preset: s.dlp_preset, epochs: s.dlp_epochs, batch: s.dlp_batch },
+                job: Job::Dlp { images: imgs },
             });
             Some(st.len() - 1)
         } else {
             None
         };
         for c in &cfgs {
+            let n = c.num_objects;
             let res = dlp.map(|_| s.image_res);
-            let steps = (s.demos * c.episode_len) as f64;
+            let demos_n = s.demos.at(n);
+            let steps = (demos_n * c.episode_len) as f64;
             st.push(Stage {
                 kind: "demos",
                 label: env_label(c),
-                config: json!({"env": c, "policy": "expert", "episodes": s.demos, "res": res, "base_seed": 0}),
+                config: json!({"env": c, "policy": "expert", "episodes": demos_n, "res": res, "base_seed": 0}),
                 resumable: false,
                 est_secs: steps
                     * if res.is_some() { rate::COLLECT_STEP_IMAGES } else { rate::COLLECT_STEP },
-                job: Job::Demos { cfg: c.clone(), episodes: s.demos, res },
+                job: Job::Demos { cfg: c.clone(), episodes: demos_n, res },
             });
             let demos = st.len() - 1;
             let encoded = dlp.map(|d| {
@@ -339,7 +427,7 @@ fn build_plan(s: &Sizes) -> Vec<Stage> {
                     label: env_label(c),
                     config: json!({"demos": hash_of(&st, demos), "dlp": hash_of(&st, d)}),
                     resumable: false,
-                    est_secs: ((s.demos + 1) * c.episode_len * 2) as f64 * rate::ENCODE_IMAGE,
+                    est_secs: (demos_n * (c.episode_len + 1) * 2) as f64 * rate::ENCODE_IMAGE,
                     job: Job::Encode { demos, dlp: d },
                 });
                 st.len() - 1
@@ -351,22 +439,30 @@ fn build_plan(s: &Sizes) -> Vec<Stage> {
                 };
                 let tok = tokens(method, c, s);
                 let per_tok = match s.net {
-                    NetPreset::Tiny => rate::TRAIN_STEP_TOKEN_TINY,
-                    NetPreset::Cpu => rate::TRAIN_STEP_TOKEN_CPU,
-                    NetPreset::Paper | NetPreset::PaperLarge => rate::TRAIN_STEP_TOKEN_PAPER,
+                    NetPreset::Tiny => rate::TRAIN_TOKEN_WINDOW_TINY,
+                    NetPreset::Cpu => rate::TRAIN_TOKEN_WINDOW_CPU,
+                    NetPreset::Paper | NetPreset::PaperLarge => rate::TRAIN_TOKEN_WINDOW_PAPER,
+                };
+                let steps = s.train_steps.at(n);
+                let batch = s.train_batch.unwrap_or(32);
+                let first = match method {
+                    Method::Dlp => s.first.as_ref().map(|f| f.at(n)),
+                    Method::Gt => None,
                 };
                 for seed in 0..s.seeds {
                     st.push(Stage {
                         kind: "policy",
                         label: format!("{}-{}-seed{seed}", method.key(), env_label(c)),
-                        config: json!({"data": hash_of(&st, data), "dlp": (method == Method::Dlp).then(|| dlp.map(|d| hash_of(&st, d))), "method": method, "net": format!("{:?}", s.net), "steps": s.train_steps, "lr": s.train_lr, "idle_tail": s.idle_tail, "seed": 42 + seed}),
+                        config: json!({"data": hash_of(&st, data), "dlp": (method == Method::Dlp).then(|| dlp.map(|d| hash_of(&st, d))), "method": method, "net": format!("{:?}", s.net), "steps": steps, "batch": s.train_batch, "first": first, "lr": s.train_lr, "idle_tail": s.idle_tail, "seed": 42 + seed}),
                         resumable: true,
-                        est_secs: s.train_steps as f64 * tok * per_tok,
+                        est_secs: (steps * 2 * batch) as f64 * tok * per_tok,
                         job: Job::Train {
                             data,
                             dlp: if method == Method::Dlp { dlp } else { None },
                             method,
                             seed,
+                            steps,
+                            first,
                         },
                     });
                     let policy = st.len() - 1;
@@ -501,12 +597,20 @@ fn run_job(st: &Stage, dir: &Path, dirs: &[PathBuf], s: &Sizes) -> Result<Value>
             collect(cfg, PolicyKind::Random, *episodes, Some(*res))
         }
         Job::Demos { cfg, episodes, res } => collect(cfg, PolicyKind::Expert, *episodes, *res),
-        Job::Dlp { images, preset, epochs, batch } => {
+        Job::Dlp { images } => {
             let mut argv = vec!["--data".to_string()];
             argv.extend(images.iter().map(|&i| dirs[i].display().to_string()));
-            argv.extend(strs(&["--preset", preset, "--epochs", &epochs.to_string()]));
-            if let Some(b) = batch {
+            argv.extend(strs(&["--preset", s.dlp_preset, "--epochs", &s.dlp_epochs.to_string()]));
+            if let Some(b) = s.dlp_batch {
                 argv.extend(strs(&["--batch", &b.to_string()]));
+            }
+            if let Some((w, n)) = s.dlp_schedule {
+                argv.extend(strs(&[
+                    "--warmup-steps",
+                    &w.to_string(),
+                    "--noisy-steps",
+                    &n.to_string(),
+                ]));
             }
             argv.extend(strs(&["--out", &dir.display().to_string(), "--seed", "0"]));
             argv.extend(strs(&["--checkpoint-every", "200", "--log-every", "10"]));
@@ -532,7 +636,7 @@ fn run_job(st: &Stage, dir: &Path, dirs: &[PathBuf], s: &Sizes) -> Result<Value>
             crate::dlp::encode(verb_args("encode", &argv)?)?;
             Ok(json!({"command": command("encode", &argv)}))
         }
-        Job::Train { data, dlp, method, seed } => {
+        Job::Train { data, dlp, method, seed, steps, first } => {
             let mut argv = strs(&[
                 "--data",
                 &dirs[*data].display().to_string(),
@@ -541,16 +645,22 @@ fn run_job(st: &Stage, dir: &Path, dirs: &[PathBuf], s: &Sizes) -> Result<Value>
                 "--preset",
                 net_name(s.net),
                 "--steps",
-                &s.train_steps.to_string(),
+                &steps.to_string(),
                 "--out",
                 &dir.display().to_string(),
                 "--checkpoint-every",
-                &(s.train_steps / 10).clamp(1, 1000).to_string(),
+                &(steps / 10).clamp(1, 1000).to_string(),
                 "--log-every",
-                &(s.train_steps / 100).clamp(1, 100).to_string(),
+                &(steps / 100).clamp(1, 100).to_string(),
                 "--seed",
                 &(42 + *seed as u64).to_string(),
             ]);
+            if let Some(b) = s.train_batch {
+                argv.extend(strs(&["--batch", &b.to_string()]));
+            }
+            if let Some(k) = first {
+                argv.extend(strs(&["--first", &k.to_string()]));
+            }
             if let Some(d) = dlp {
                 argv.extend(strs(&["--dlp", &dirs[*d].join("last").display().to_string()]));
             }
@@ -932,6 +1042,31 @@ mod tests {
         d.sort();
         d.dedup();
         assert_eq!(d.len(), a.len());
+    }
+
+    #[test]
+    fn windows_count_the_kept_particles() {
+        // At each of the 5 horizon steps: an action token and two views of K particles.
+        let q = sizes(Preset::Quick);
+        let one = env_cfg(Task::PushCube, 1, &q);
+        let two = env_cfg(Task::PushCube, 2, &q);
+        assert_eq!(tokens(Method::Dlp, &one, &q), 125.0);
+        assert_eq!(tokens(Method::Dlp, &two, &q), 165.0);
+        assert_eq!(tokens(Method::Gt, &two, &q), 20.0);
+        let mut all = q.clone();
+        all.first = None;
+        assert_eq!(tokens(Method::Dlp, &one, &all), 245.0);
+        // Sizes by object count: the last entry holds for more objects.
+        assert_eq!((q.demos.at(1), q.demos.at(2), q.demos.at(6)), (500, 2000, 2000));
+        // The quick plan trains each count on its own K.
+        let firsts: Vec<Option<usize>> = build_plan(&q)
+            .iter()
+            .filter_map(|st| match st.job {
+                Job::Train { first, .. } => Some(first),
+                _ => None,
+            })
+            .collect();
+        assert_eq!(firsts, vec![Some(12), Some(16)]);
     }
 
     #[test]
