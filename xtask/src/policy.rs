@@ -11,7 +11,7 @@ use ec_data::env::BatchEnv;
 use ec_data::metrics::{EpisodeMetrics, MetricsSummary};
 use ec_data::seeds::SeedDomain;
 use ec_diffusion::policy::{Policy, PolicySpec, PolicySpecParts, Sampler};
-use ec_diffusion::train::{LrDecay, TRAINER_STATE, TrainConfig, Trainer};
+use ec_diffusion::train::{Grow, LrDecay, TRAINER_STATE, TrainConfig, Trainer};
 use ec_diffusion::windows::{WindowFields, Windows};
 use ec_diffusion::{Diffusion, DiffusionConfig};
 use ec_transformer::{Denoiser, seeded_var_builder};
@@ -91,6 +91,14 @@ pub struct TrainArgs {
     /// The learning rate at the end of the decay (default: a tenth of `--lr`).
     #[arg(long, requires = "lr_decay_from")]
     pub lr_final: Option<f64>,
+    /// From this step on, accumulate `--grow-accumulate` micro-batches per optimiser step (a
+    /// larger batch late in the run; the original keeps 2). May be added when resuming a run
+    /// that has not yet passed this step.
+    #[arg(long)]
+    pub grow_batch_from: Option<usize>,
+    /// Micro-batches per step after `--grow-batch-from` (default 4: twice the windows).
+    #[arg(long, requires = "grow_batch_from")]
+    pub grow_accumulate: Option<usize>,
     /// Token width D in place of the preset's (the input and output MLPs' hidden width
     /// follows it). A pixel window has 245 tokens, so a narrower network is the main lever on
     /// a CPU step's cost; the head count must divide it.
@@ -177,6 +185,16 @@ pub fn train(a: TrainArgs) -> Result<()> {
         }
         train_cfg.lr_decay = Some(LrDecay { start, end: a.steps, final_lr });
     }
+    if let Some(start) = a.grow_batch_from {
+        let accumulate = a.grow_accumulate.unwrap_or(2 * train_cfg.accumulate);
+        if start >= a.steps {
+            bail!("--grow-batch-from {start} must be below --steps {}", a.steps);
+        }
+        if accumulate == 0 {
+            bail!("--grow-accumulate must be at least 1");
+        }
+        train_cfg.grow = Some(Grow { start, accumulate });
+    }
     let data = Windows::load_with_idle_tail(&ds, &fields, horizon, train_cfg.idle_tail)
         .with_context(|| format!("windows of {}", a.data.display()))?;
     let (views, k, f) = match &dlp_source {
@@ -233,8 +251,8 @@ pub fn train(a: TrainArgs) -> Result<()> {
         if !t.cfg.resumable_as(&train_cfg, t.step) {
             bail!(
                 "{} holds a run trained with {:?} to step {}; resuming it with {:?} would mix \
-                 two runs (pass the same options, a learning-rate decay that starts at or after \
-                 the checkpoint's step, or another --out)",
+                 two runs (pass the same options, a learning-rate decay or batch growth that \
+                 starts at or after the checkpoint's step, or another --out)",
                 a.out.display(),
                 t.cfg,
                 t.step,
@@ -245,6 +263,13 @@ pub fn train(a: TrainArgs) -> Result<()> {
             println!(
                 "learning-rate decay {:?} -> {:?} (no step taken so far is affected)",
                 t.cfg.lr_decay, train_cfg.lr_decay
+            );
+            t.cfg = train_cfg.clone();
+        }
+        if t.cfg.grow != train_cfg.grow {
+            println!(
+                "batch growth {:?} -> {:?} (no step taken so far is affected)",
+                t.cfg.grow, train_cfg.grow
             );
             t.cfg = train_cfg.clone();
         }
@@ -649,6 +674,8 @@ mod tests {
             batch: None,
             lr_decay_from: None,
             lr_final: None,
+            grow_batch_from: None,
+            grow_accumulate: None,
             width: None,
             layers: None,
             heads: None,

@@ -38,6 +38,18 @@ pub struct TrainConfig {
     /// constant, as the original.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub lr_decay: Option<LrDecay>,
+    /// An optional larger optimiser batch late in the run: from step `start` on, `accumulate`
+    /// micro-batches per step. `None` keeps the batch, as the original.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub grow: Option<Grow>,
+}
+
+/// From optimiser step `start` (0-based, as [`TrainConfig::lr_at`]) on, each step accumulates
+/// `accumulate` micro-batches instead of [`TrainConfig::accumulate`].
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+pub struct Grow {
+    pub start: usize,
+    pub accumulate: usize,
 }
 
 /// Cosine decay of the learning rate from `lr` at step `start` to `final_lr` at step `end`
@@ -64,16 +76,28 @@ impl TrainConfig {
         d.final_lr + (self.lr - d.final_lr) * 0.5 * (1.0 + (std::f64::consts::PI * x).cos())
     }
 
+    /// Micro-batches of optimiser step `step` (0-based).
+    pub fn accumulate_at(&self, step: usize) -> usize {
+        match self.grow {
+            Some(g) if step >= g.start => g.accumulate,
+            _ => self.accumulate,
+        }
+    }
+
     /// Whether a run trained with `self` up to `step` can continue under `other`: every
-    /// setting is the same, and the two learning-rate schedules agree on every step already
-    /// taken (a decay added or changed later starts at or after `step`), so the resumed run
-    /// is the run `other` would have made uninterrupted.
+    /// setting is the same, and the two learning-rate and batch schedules agree on every step
+    /// already taken (a decay or growth added or changed later starts at or after `step`), so
+    /// the resumed run is the run `other` would have made uninterrupted.
     pub fn resumable_as(&self, other: &TrainConfig, step: usize) -> bool {
-        let same_but_decay = TrainConfig { lr_decay: other.lr_decay, ..self.clone() } == *other;
-        let untouched = |d: Option<LrDecay>| d.is_none_or(|d| d.start >= step);
-        same_but_decay
+        let same_but_schedules =
+            TrainConfig { lr_decay: other.lr_decay, grow: other.grow, ..self.clone() } == *other;
+        let decay_untouched = |d: Option<LrDecay>| d.is_none_or(|d| d.start >= step);
+        let grow_untouched = |g: Option<Grow>| g.is_none_or(|g| g.start >= step);
+        same_but_schedules
             && (self.lr_decay == other.lr_decay
-                || (untouched(self.lr_decay) && untouched(other.lr_decay)))
+                || (decay_untouched(self.lr_decay) && decay_untouched(other.lr_decay)))
+            && (self.grow == other.grow
+                || (grow_untouched(self.grow) && grow_untouched(other.grow)))
     }
 
     /// The original's settings.
@@ -88,6 +112,7 @@ impl TrainConfig {
             seed: 42,
             idle_tail: None,
             lr_decay: None,
+            grow: None,
         }
     }
 }
@@ -136,12 +161,13 @@ impl Trainer {
         }
         if cfg.batch == 0
             || cfg.accumulate == 0
+            || cfg.grow.is_some_and(|g| g.accumulate == 0)
             || cfg.ema_every == 0
             || cfg.lr.is_nan()
             || cfg.lr <= 0.0
         {
             candle_core::bail!(
-                "train config needs batch, accumulate, ema_every ≥ 1 and lr > 0, got {cfg:?}"
+                "train config needs batch, accumulate (also grown), ema_every ≥ 1 and lr > 0, got {cfg:?}"
             );
         }
         let (names, vars) = sorted_vars(varmap);
@@ -153,7 +179,8 @@ impl Trainer {
         Ok(Self { cfg, names, vars, ema, adam: Adam { m, v, t: 0 }, rng, step: 0 })
     }
 
-    /// One optimiser step on `accumulate` random micro-batches of windows.
+    /// One optimiser step on `accumulate` (from the growth's start: its `accumulate`) random
+    /// micro-batches of windows.
     pub fn train_step(
         &mut self,
         diffusion: &Diffusion,
@@ -175,7 +202,8 @@ impl Trainer {
         let mut grads: Vec<Option<Tensor>> = vec![None; self.vars.len()];
         let (mut loss_sum, mut a0_sum) = (0f32, 0f32);
         let mut buf = Vec::new();
-        for _ in 0..self.cfg.accumulate {
+        let acc = self.cfg.accumulate_at(self.step);
+        for _ in 0..acc {
             let mut x0 = Vec::with_capacity(self.cfg.batch * h * d);
             for _ in 0..self.cfg.batch {
                 let i = self.rng.random_range(0..data.len());
@@ -195,7 +223,7 @@ impl Trainer {
             }
             loss_sum += lv;
             a0_sum += l.a0_loss.to_scalar::<f32>()?;
-            let g = (l.loss / self.cfg.accumulate as f64)?.backward()?;
+            let g = (l.loss / acc as f64)?.backward()?;
             for (k, v) in self.vars.iter().enumerate() {
                 if let Some(gk) = g.get(v.as_tensor()) {
                     grads[k] = Some(match grads[k].take() {
@@ -246,7 +274,7 @@ impl Trainer {
                 };
             }
         }
-        let n = self.cfg.accumulate as f32;
+        let n = acc as f32;
         Ok(StepLog { step: self.step, loss: loss_sum / n, a0_loss: a0_sum / n })
     }
 
@@ -431,6 +459,7 @@ mod tests {
             seed: 5,
             idle_tail: None,
             lr_decay: None,
+            grow: None,
         }
     }
 
@@ -579,6 +608,49 @@ mod tests {
         assert!(t2.cfg.resumable_as(&decayed, t2.step));
         t2.cfg = decayed;
         resumed.extend(s.losses(&mut t2, &net2, 6));
+        assert_eq!(full, resumed);
+    }
+
+    #[test]
+    fn a_growth_may_be_added_on_resume_only_where_no_step_was_taken() {
+        let plain = small_cfg();
+        let at = |start| TrainConfig { grow: Some(Grow { start, accumulate: 4 }), ..small_cfg() };
+        assert_eq!((at(5).accumulate_at(4), at(5).accumulate_at(5)), (2, 4));
+        assert!(plain.resumable_as(&at(50), 50), "a growth from the resume step");
+        assert!(!plain.resumable_as(&at(40), 50), "a growth that rewrites taken steps");
+        assert!(at(60).resumable_as(&at(70), 50), "a future growth moved later");
+        assert!(!at(40).resumable_as(&plain, 50), "a growth already under way");
+        let other_batch = TrainConfig { batch: 16, ..at(50) };
+        assert!(!plain.resumable_as(&other_batch, 50), "another micro-batch");
+        let empty = TrainConfig { grow: Some(Grow { start: 3, accumulate: 0 }), ..small_cfg() };
+        let err = Trainer::new(empty, &VarMap::new()).err().expect("no micro-batch refused");
+        assert!(err.to_string().contains("also grown"), "{err}");
+    }
+
+    #[test]
+    fn a_growth_added_on_resume_trains_as_if_it_had_been_set_from_the_start() {
+        let s = setup();
+        let dev = Device::Cpu;
+        let grown = TrainConfig { grow: Some(Grow { start: 4, accumulate: 3 }), ..small_cfg() };
+        let run = |cfg: TrainConfig, steps: usize| {
+            let (vm, net) = model(&s.net_cfg, 3);
+            let mut t = Trainer::new(cfg, &vm).expect("trainer");
+            s.losses(&mut t, &net, steps)
+        };
+        let full = run(grown.clone(), 8);
+        let plain = run(small_cfg(), 8);
+        assert_eq!(full[..4], plain[..4], "the same run before the growth");
+        assert_ne!(full[4..], plain[4..], "the growth changes the run");
+        let tmp = tempfile::tempdir().expect("tmp");
+        let (vm1, net1) = model(&s.net_cfg, 3);
+        let mut t1 = Trainer::new(small_cfg(), &vm1).expect("trainer");
+        let mut resumed = s.losses(&mut t1, &net1, 4);
+        t1.save(tmp.path()).expect("save");
+        let (vm2, net2) = model(&s.net_cfg, 99);
+        let mut t2 = Trainer::load(tmp.path(), &vm2, &dev).expect("load");
+        assert!(t2.cfg.resumable_as(&grown, t2.step));
+        t2.cfg = grown;
+        resumed.extend(s.losses(&mut t2, &net2, 4));
         assert_eq!(full, resumed);
     }
 
