@@ -128,6 +128,8 @@ struct Sizes {
     train_steps: PerCount,
     /// Policy micro-batch (`None`: the original's 32); two of them make an optimiser step.
     train_batch: Option<usize>,
+    /// `train --grow-batch-from S`: twice the windows per optimiser step from step S on.
+    train_grow: Option<usize>,
     /// `train --first K`: the DLP policy keeps each view's first K particles (`None`: all).
     first: Option<PerCount>,
     /// Policy learning rate (`None`: the original's 8e-5) and `--idle-tail` (`None`: every
@@ -162,6 +164,7 @@ fn sizes(p: Preset) -> Sizes {
             net: NetPreset::Tiny,
             train_steps: PerCount(&[20]),
             train_batch: None,
+            train_grow: Some(10),
             first: Some(PerCount(&[12])),
             train_lr: None,
             idle_tail: None,
@@ -192,6 +195,7 @@ fn sizes(p: Preset) -> Sizes {
             net: NetPreset::Cpu,
             train_steps: PerCount(&[24_000]),
             train_batch: Some(16),
+            train_grow: None,
             first: Some(PerCount(&[12, 16])),
             train_lr: Some(6e-4),
             idle_tail: Some(3),
@@ -218,6 +222,7 @@ fn sizes(p: Preset) -> Sizes {
             net: NetPreset::Cpu,
             train_steps: PerCount(&[30_000]),
             train_batch: None,
+            train_grow: None,
             first: None,
             train_lr: Some(6e-4),
             idle_tail: Some(3),
@@ -244,6 +249,7 @@ fn sizes(p: Preset) -> Sizes {
             net: NetPreset::Paper,
             train_steps: PerCount(&[500_000]),
             train_batch: None,
+            train_grow: None,
             first: None,
             train_lr: None,
             idle_tail: None,
@@ -445,6 +451,9 @@ fn build_plan(s: &Sizes) -> Vec<Stage> {
                 };
                 let steps = s.train_steps.at(n);
                 let batch = s.train_batch.unwrap_or(32);
+                // Windows per run: two micro-batches per step, four after the growth.
+                let grow = s.train_grow.map_or(steps, |g| g.min(steps));
+                let windows = (2 * grow + 4 * (steps - grow)) * batch;
                 let first = match method {
                     Method::Dlp => s.first.as_ref().map(|f| f.at(n)),
                     Method::Gt => None,
@@ -453,9 +462,9 @@ fn build_plan(s: &Sizes) -> Vec<Stage> {
                     st.push(Stage {
                         kind: "policy",
                         label: format!("{}-{}-seed{seed}", method.key(), env_label(c)),
-                        config: json!({"data": hash_of(&st, data), "dlp": (method == Method::Dlp).then(|| dlp.map(|d| hash_of(&st, d))), "method": method, "net": format!("{:?}", s.net), "steps": steps, "batch": s.train_batch, "first": first, "lr": s.train_lr, "idle_tail": s.idle_tail, "seed": 42 + seed}),
+                        config: json!({"data": hash_of(&st, data), "dlp": (method == Method::Dlp).then(|| dlp.map(|d| hash_of(&st, d))), "method": method, "net": format!("{:?}", s.net), "steps": steps, "batch": s.train_batch, "grow": s.train_grow, "first": first, "lr": s.train_lr, "idle_tail": s.idle_tail, "seed": 42 + seed}),
                         resumable: true,
-                        est_secs: (steps * 2 * batch) as f64 * tok * per_tok,
+                        est_secs: windows as f64 * tok * per_tok,
                         job: Job::Train {
                             data,
                             dlp: if method == Method::Dlp { dlp } else { None },
@@ -660,6 +669,9 @@ fn run_job(st: &Stage, dir: &Path, dirs: &[PathBuf], s: &Sizes) -> Result<Value>
             }
             if let Some(k) = first {
                 argv.extend(strs(&["--first", &k.to_string()]));
+            }
+            if let Some(g) = s.train_grow {
+                argv.extend(strs(&["--grow-batch-from", &g.to_string()]));
             }
             if let Some(d) = dlp {
                 argv.extend(strs(&["--dlp", &dirs[*d].join("last").display().to_string()]));
