@@ -36,7 +36,7 @@ pub enum Preset {
     /// The whole pipeline at toy sizes, minutes on 2 cores (CI): plumbing, not quality.
     Smoke,
     /// PushCube 1 and 2 cubes from pixels with the settings measured to work on a 2-core CPU
-    /// (default; about 10 hours there, resumable: docs/ARCHITECTURE.md, "Presets").
+    /// (default; about 12 hours there, resumable: docs/ARCHITECTURE.md, "Presets").
     Quick,
     /// The paper's PushCube and PushT tables (1/2/3 objects) at CPU scale (overnight).
     Cpu,
@@ -176,7 +176,8 @@ fn sizes(p: Preset) -> Sizes {
         // The settings measured to work on this 2-core machine (docs/ARCHITECTURE.md, "From
         // pixels"): the DLP of `runs/dlp-app3` (random images of 3–6 cubes, 6 epochs with a
         // 500 + 1,500-step schedule), 500 / 2,000 demonstrations, and a cpu-net policy on each
-        // view's first 12 / 16 particles with micro-batch 16, lr 6e-4 and idle tail 3.
+        // view's first 12 / 16 particles with micro-batch 16, lr 6e-4 and idle tail 3, twice the
+        // windows per step from step 12,000 (on 1-cube ground truth: 0.90 at 20,000 steps).
         Preset::Quick => Sizes {
             tasks: vec![Task::PushCube],
             objects: vec![1, 2],
@@ -193,9 +194,9 @@ fn sizes(p: Preset) -> Sizes {
             dlp_schedule: Some((500, 1500)),
             demos: PerCount(&[500, 2000]),
             net: NetPreset::Cpu,
-            train_steps: PerCount(&[24_000]),
+            train_steps: PerCount(&[20_000]),
             train_batch: Some(16),
-            train_grow: None,
+            train_grow: Some(12_000),
             first: Some(PerCount(&[12, 16])),
             train_lr: Some(6e-4),
             idle_tail: Some(3),
