@@ -259,17 +259,11 @@ pub fn train(a: TrainArgs) -> Result<()> {
                 train_cfg
             );
         }
-        if t.cfg.lr_decay != train_cfg.lr_decay {
+        if (t.cfg.lr_decay, t.cfg.grow) != (train_cfg.lr_decay, train_cfg.grow) {
             println!(
-                "learning-rate decay {:?} -> {:?} (no step taken so far is affected)",
-                t.cfg.lr_decay, train_cfg.lr_decay
-            );
-            t.cfg = train_cfg.clone();
-        }
-        if t.cfg.grow != train_cfg.grow {
-            println!(
-                "batch growth {:?} -> {:?} (no step taken so far is affected)",
-                t.cfg.grow, train_cfg.grow
+                "learning-rate decay {:?} -> {:?}, batch growth {:?} -> {:?} (no step taken so \
+                 far is affected)",
+                t.cfg.lr_decay, train_cfg.lr_decay, t.cfg.grow, train_cfg.grow
             );
             t.cfg = train_cfg.clone();
         }
