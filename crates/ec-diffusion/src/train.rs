@@ -439,6 +439,29 @@ mod tests {
                 })
                 .collect()
         }
+
+        /// The losses of `n` steps of a fresh trainer of `cfg` (model seed 3).
+        fn fresh_run(&self, cfg: TrainConfig, n: usize) -> Vec<f32> {
+            let (vm, net) = model(&self.net_cfg, 3);
+            let mut t = Trainer::new(cfg, &vm).expect("trainer");
+            self.losses(&mut t, &net, n)
+        }
+
+        /// The losses of `before` steps of `small_cfg()`, a checkpoint restored into a model
+        /// of another seed, then `after` steps under `then` (checked to be resumable).
+        fn resumed_as(&self, before: usize, then: TrainConfig, after: usize) -> Vec<f32> {
+            let tmp = tempfile::tempdir().expect("tmp");
+            let (vm1, net1) = model(&self.net_cfg, 3);
+            let mut t1 = Trainer::new(small_cfg(), &vm1).expect("trainer");
+            let mut losses = self.losses(&mut t1, &net1, before);
+            t1.save(tmp.path()).expect("save");
+            let (vm2, net2) = model(&self.net_cfg, 99);
+            let mut t2 = Trainer::load(tmp.path(), &vm2, &Device::Cpu).expect("load");
+            assert!(t2.cfg.resumable_as(&then, t2.step));
+            t2.cfg = then;
+            losses.extend(self.losses(&mut t2, &net2, after));
+            losses
+        }
     }
 
     fn model(cfg: &Config, seed: u64) -> (VarMap, Denoiser) {
@@ -585,30 +608,14 @@ mod tests {
     #[test]
     fn a_decay_added_on_resume_trains_as_if_it_had_been_set_from_the_start() {
         let s = setup();
-        let dev = Device::Cpu;
         let decayed = TrainConfig {
             lr_decay: Some(LrDecay { start: 4, end: 8, final_lr: 1e-5 }),
             ..small_cfg()
         };
-        let run = |cfg: TrainConfig, steps: usize| {
-            let (vm, net) = model(&s.net_cfg, 3);
-            let mut t = Trainer::new(cfg, &vm).expect("trainer");
-            s.losses(&mut t, &net, steps)
-        };
-        let full = run(decayed.clone(), 10);
-        assert_ne!(full, run(small_cfg(), 10), "the decay changes the run");
+        let full = s.fresh_run(decayed.clone(), 10);
+        assert_ne!(full, s.fresh_run(small_cfg(), 10), "the decay changes the run");
         // Four constant-lr steps, then resumed with the decay.
-        let tmp = tempfile::tempdir().expect("tmp");
-        let (vm1, net1) = model(&s.net_cfg, 3);
-        let mut t1 = Trainer::new(small_cfg(), &vm1).expect("trainer");
-        let mut resumed = s.losses(&mut t1, &net1, 4);
-        t1.save(tmp.path()).expect("save");
-        let (vm2, net2) = model(&s.net_cfg, 99);
-        let mut t2 = Trainer::load(tmp.path(), &vm2, &dev).expect("load");
-        assert!(t2.cfg.resumable_as(&decayed, t2.step));
-        t2.cfg = decayed;
-        resumed.extend(s.losses(&mut t2, &net2, 6));
-        assert_eq!(full, resumed);
+        assert_eq!(full, s.resumed_as(4, decayed, 6));
     }
 
     #[test]
@@ -630,28 +637,13 @@ mod tests {
     #[test]
     fn a_growth_added_on_resume_trains_as_if_it_had_been_set_from_the_start() {
         let s = setup();
-        let dev = Device::Cpu;
         let grown = TrainConfig { grow: Some(Grow { start: 4, accumulate: 3 }), ..small_cfg() };
-        let run = |cfg: TrainConfig, steps: usize| {
-            let (vm, net) = model(&s.net_cfg, 3);
-            let mut t = Trainer::new(cfg, &vm).expect("trainer");
-            s.losses(&mut t, &net, steps)
-        };
-        let full = run(grown.clone(), 8);
-        let plain = run(small_cfg(), 8);
+        let full = s.fresh_run(grown.clone(), 8);
+        let plain = s.fresh_run(small_cfg(), 8);
         assert_eq!(full[..4], plain[..4], "the same run before the growth");
         assert_ne!(full[4..], plain[4..], "the growth changes the run");
-        let tmp = tempfile::tempdir().expect("tmp");
-        let (vm1, net1) = model(&s.net_cfg, 3);
-        let mut t1 = Trainer::new(small_cfg(), &vm1).expect("trainer");
-        let mut resumed = s.losses(&mut t1, &net1, 4);
-        t1.save(tmp.path()).expect("save");
-        let (vm2, net2) = model(&s.net_cfg, 99);
-        let mut t2 = Trainer::load(tmp.path(), &vm2, &dev).expect("load");
-        assert!(t2.cfg.resumable_as(&grown, t2.step));
-        t2.cfg = grown;
-        resumed.extend(s.losses(&mut t2, &net2, 4));
-        assert_eq!(full, resumed);
+        // Four plain steps, then resumed with the growth.
+        assert_eq!(full, s.resumed_as(4, grown, 4));
     }
 
     #[test]
