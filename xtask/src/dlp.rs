@@ -7,7 +7,7 @@ use clap::Args;
 use ec_data::dataset::{Dataset, FieldData, FieldSpec};
 use ec_dlp::Config;
 use ec_dlp::data::{ImageSet, load_splits};
-use ec_dlp::train::{TRAINER_STATE, Trainer, load_model, new_model, save_model};
+use ec_dlp::train::{Trainer, load_model, new_model, save_model};
 use indicatif::{ProgressBar, ProgressStyle};
 use std::io::Write;
 use std::path::{Path, PathBuf};
@@ -184,15 +184,17 @@ fn write_loss_plot(dir: &Path) -> Result<()> {
 }
 
 /// Keeps the log lines of steps a checkpoint covers (a killed run may have logged past it).
-fn trim_log(path: &Path, step: usize) -> Result<()> {
+/// Keeps the lines of the log at `path` up to `step`, the checkpoint's. `mid_epoch`: the
+/// checkpoint is inside an epoch, so a validation line at `step` itself came from a run cut
+/// after validating and before checkpointing, and the resumed run will write it again.
+fn trim_log(path: &Path, step: usize, mid_epoch: bool) -> Result<()> {
     let Ok(text) = std::fs::read_to_string(path) else { return Ok(()) };
     let kept: Vec<&str> = text
         .lines()
         .filter(|l| {
-            serde_json::from_str::<serde_json::Value>(l)
-                .ok()
-                .and_then(|v| v["step"].as_u64())
-                .is_some_and(|s| s as usize <= step)
+            let Ok(v) = serde_json::from_str::<serde_json::Value>(l) else { return false };
+            let Some(s) = v["step"].as_u64().map(|s| s as usize) else { return false };
+            s < step || (s == step && !(mid_epoch && v.get("val_loss").is_some()))
         })
         .collect();
     let mut out = kept.join("\n");
@@ -208,7 +210,7 @@ pub fn train_dlp(a: TrainDlpArgs) -> Result<()> {
     let dev = Device::Cpu;
     std::fs::create_dir_all(&a.out)?;
     let ckpt = a.out.join(CHECKPOINT_DIR);
-    let (mut trainer, varmap, model) = if ckpt.join(TRAINER_STATE).exists() {
+    let (mut trainer, varmap, model) = if Trainer::saved(&ckpt)? {
         let (t, vm, m) = Trainer::load(&ckpt, &dev)?;
         // The config the flags ask for (preset or --config, then the overrides) must be the
         // checkpoint's, and so must the seed.
@@ -228,9 +230,11 @@ pub fn train_dlp(a: TrainDlpArgs) -> Result<()> {
             );
         }
         println!("resuming {} at epoch {} step {}", ckpt.display(), t.epoch, t.step);
-        trim_log(&a.out.join(LOG_FILE), t.step)?;
+        trim_log(&a.out.join(LOG_FILE), t.step, t.step_in_epoch > 0)?;
         (t, vm, m)
     } else {
+        // No checkpoint: whatever log is there is a killed run's before its first checkpoint.
+        trim_log(&a.out.join(LOG_FILE), 0, true)?;
         let mut cfg = a.base_config()?;
         a.override_config(&mut cfg);
         cfg.validate().map_err(anyhow::Error::msg)?;

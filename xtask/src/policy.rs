@@ -11,7 +11,7 @@ use ec_data::env::BatchEnv;
 use ec_data::metrics::{EpisodeMetrics, MetricsSummary};
 use ec_data::seeds::SeedDomain;
 use ec_diffusion::policy::{Policy, PolicySpec, PolicySpecParts, Sampler};
-use ec_diffusion::train::{Grow, LrDecay, TRAINER_STATE, TrainConfig, Trainer};
+use ec_diffusion::train::{Grow, LrDecay, TrainConfig, Trainer};
 use ec_diffusion::windows::{WindowFields, Windows};
 use ec_diffusion::{Diffusion, DiffusionConfig};
 use ec_transformer::{Denoiser, seeded_var_builder};
@@ -246,7 +246,7 @@ pub fn train(a: TrainArgs) -> Result<()> {
         }
         s.save(&a.out)?;
     }
-    let mut trainer = if a.out.join(TRAINER_STATE).exists() {
+    let mut trainer = if Trainer::saved(&a.out)? {
         let mut t = Trainer::load(&a.out, &varmap, &dev)?;
         if !t.cfg.resumable_as(&train_cfg, t.step) {
             bail!(

@@ -327,6 +327,8 @@ enum Job {
     },
     Eval {
         policy: usize,
+        /// The DLP stage whose model renders-and-encodes the observations (`--input dlp`).
+        dlp: Option<usize>,
         cfg: PushEnvConfig,
         method: Method,
         seed: usize,
@@ -486,7 +488,13 @@ fn build_plan(s: &Sizes) -> Vec<Stage> {
                         est_secs: (s.eval_episodes * c.episode_len) as f64
                             * (sampler_steps * tok * rate::EVAL_STEP_TOKEN
                                 + render * rate::COLLECT_STEP_IMAGES),
-                        job: Job::Eval { policy, cfg: c.clone(), method, seed },
+                        job: Job::Eval {
+                            policy,
+                            dlp: if method == Method::Dlp { dlp } else { None },
+                            cfg: c.clone(),
+                            method,
+                            seed,
+                        },
                     });
                 }
             }
@@ -691,7 +699,7 @@ fn run_job(st: &Stage, dir: &Path, dirs: &[PathBuf], s: &Sizes) -> Result<Value>
                 json!({"final_loss": last.as_ref().map(|v| v["loss"].clone()), "loss_png": "loss.png", "command": command("train", &argv), "seconds_this_run": t0.elapsed().as_secs_f64()}),
             )
         }
-        Job::Eval { policy, cfg, seed, .. } => {
+        Job::Eval { policy, dlp, cfg, seed, .. } => {
             let r = crate::policy::eval_policy(&EvalArgs {
                 policy: dirs[*policy].clone(),
                 env: EnvArgs {
@@ -706,7 +714,9 @@ fn run_job(st: &Stage, dir: &Path, dirs: &[PathBuf], s: &Sizes) -> Result<Value>
                 batch: s.eval_batch,
                 ddim: s.ddim,
                 json: false,
-                dlp: None,
+                // This run's DLP stage, not the path the policy saved: the run directory may
+                // have moved since (the policy's check of the model's content hash still holds).
+                dlp: dlp.map(|d| dirs[d].join("last")),
                 out: Some(dir.to_path_buf()),
                 gifs: s.gifs,
             })?;
@@ -743,6 +753,8 @@ pub fn reproduce(a: ReproduceArgs) -> Result<()> {
             bail!("--objects must be ≥ 1, got {o:?}");
         }
         s.objects = o.clone();
+        s.objects.sort_unstable();
+        s.objects.dedup();
     }
     if let Some(n) = a.seeds {
         if n == 0 {
@@ -751,11 +763,17 @@ pub fn reproduce(a: ReproduceArgs) -> Result<()> {
         s.seeds = n;
     }
     let plan = build_plan(&s);
+    check_envs(&plan)?;
     let dirs: Vec<PathBuf> = plan.iter().map(|st| st.dir(&out)).collect();
-    let done = |i: usize| read_record(&dirs[i]).is_some_and(|r| r.config == plan[i].config);
+    let records: Vec<Option<StageRecord>> =
+        dirs.iter().map(|d| read_record(d)).collect::<Result<_>>()?;
+    let done = |i: usize| records[i].as_ref().is_some_and(|r| r.config == plan[i].config);
     println!("reproduce --preset {name} → {}", out.display());
-    let total_est: f64 =
-        plan.iter().enumerate().filter(|(i, _)| !done(*i)).map(|(_, st)| st.est_secs).sum();
+    // What is left of each stage: a training stage killed part way resumes from its checkpoint.
+    let left_of = |i: usize| {
+        if done(i) { 0.0 } else { plan[i].est_secs * (1.0 - progress(&plan[i], &dirs[i], &s)) }
+    };
+    let total_est: f64 = (0..plan.len()).map(left_of).sum();
     println!("{} stages, estimated {} left on 2 cores:", plan.len(), fmt_secs(total_est));
     for (i, st) in plan.iter().enumerate() {
         println!(
@@ -763,7 +781,7 @@ pub fn reproduce(a: ReproduceArgs) -> Result<()> {
             i + 1,
             st.kind,
             st.label,
-            if done(i) { "done".to_string() } else { format!("~{}", fmt_secs(st.est_secs)) },
+            if done(i) { "done".to_string() } else { format!("~{}", fmt_secs(left_of(i))) },
             dirs[i].file_name().map(|f| f.to_string_lossy().to_string()).unwrap_or_default()
         );
     }
@@ -772,21 +790,22 @@ pub fn reproduce(a: ReproduceArgs) -> Result<()> {
     }
     std::fs::create_dir_all(&out).with_context(|| format!("creating {}", out.display()))?;
     let t_run = Instant::now();
-    let mut records = Vec::with_capacity(plan.len());
+    let mut finished = Vec::with_capacity(plan.len());
     let mut left = total_est;
     for (i, st) in plan.iter().enumerate() {
         let dir = &dirs[i];
-        if let Some(r) = read_record(dir).filter(|r| r.config == st.config) {
-            records.push((r, true));
+        if let Some(r) = records[i].clone().filter(|r| r.config == st.config) {
+            finished.push((r, true));
             continue;
         }
+        let est_left = left_of(i);
         println!(
             "\n== [{}/{}] {} {} (est. {}, run elapsed {}, left ~{}) → {}",
             i + 1,
             plan.len(),
             st.kind,
             st.label,
-            fmt_secs(st.est_secs),
+            fmt_secs(est_left),
             fmt_secs(t_run.elapsed().as_secs_f64()),
             fmt_secs(left),
             dir.display()
@@ -810,10 +829,10 @@ pub fn reproduce(a: ReproduceArgs) -> Result<()> {
         };
         write_atomic(&dir.join(STAGE_FILE), &serde_json::to_vec_pretty(&rec)?)?;
         println!("   done in {}", fmt_secs(rec.seconds));
-        left = (left - st.est_secs).max(0.0);
-        records.push((rec, false));
+        left = (left - est_left).max(0.0);
+        finished.push((rec, false));
     }
-    report(&out, &name, &s, &plan, &dirs, &records, t_run.elapsed().as_secs_f64())?;
+    report(&out, &name, &s, &plan, &dirs, &finished, t_run.elapsed().as_secs_f64())?;
     println!(
         "\nwrote {} and {}",
         out.join(REPORT_FILE).display(),
@@ -822,8 +841,51 @@ pub fn reproduce(a: ReproduceArgs) -> Result<()> {
     Ok(())
 }
 
-fn read_record(dir: &Path) -> Option<StageRecord> {
-    serde_json::from_slice(&std::fs::read(dir.join(STAGE_FILE)).ok()?).ok()
+/// Checks every environment the plan will build, so that a bad `--objects` fails now rather
+/// than hours in, after the DLP stage.
+fn check_envs(plan: &[Stage]) -> Result<()> {
+    for st in plan {
+        if let Job::RandomImages { cfg, .. } | Job::Demos { cfg, .. } | Job::Eval { cfg, .. } =
+            &st.job
+        {
+            cfg.validate().with_context(|| {
+                format!("--envs / --objects: {} with {} objects", cfg.task.name(), cfg.num_objects)
+            })?;
+        }
+    }
+    Ok(())
+}
+
+/// The record of a finished stage; `None` if the stage has not finished (no record yet). A
+/// record that does not parse is an error naming the file, not a reason to redo the stage.
+fn read_record(dir: &Path) -> Result<Option<StageRecord>> {
+    let path = dir.join(STAGE_FILE);
+    let bytes = match std::fs::read(&path) {
+        Ok(b) => b,
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(None),
+        Err(e) => return Err(e).with_context(|| path.display().to_string()),
+    };
+    let rec = serde_json::from_slice(&bytes).with_context(|| {
+        format!("{}: not a stage record (delete it to redo the stage)", path.display())
+    })?;
+    Ok(Some(rec))
+}
+
+/// The fraction of a training stage its checkpoint in `dir` has done (0 for other stages and
+/// for a training that has not checkpointed yet): the policy's step over its steps, the DLP's
+/// finished epochs over its epochs.
+fn progress(st: &Stage, dir: &Path, s: &Sizes) -> f64 {
+    let (state, key, total) = match &st.job {
+        Job::Train { steps, .. } => (dir.join("trainer.json"), "step", *steps),
+        Job::Dlp { .. } => (dir.join("checkpoint").join("trainer.json"), "epoch", s.dlp_epochs),
+        _ => return 0.0,
+    };
+    let done = std::fs::read(&state)
+        .ok()
+        .and_then(|b| serde_json::from_slice::<Value>(&b).ok())
+        .and_then(|v| v[key].as_f64())
+        .unwrap_or(0.0);
+    if total > 0 { (done / total as f64).clamp(0.0, 1.0) } else { 0.0 }
 }
 
 /// The headline metric of an environment (the paper's main table): success rate on PushCube,
@@ -1089,5 +1151,38 @@ mod tests {
         assert_eq!(paper_cell(&p, Method::Dlp, Task::PushT, 3), Some((0.805, 0.256)));
         assert_eq!(paper_cell(&p, Method::Gt, Task::PushCube, 2), Some((0.963, 0.015)));
         assert_eq!(paper_cell(&p, Method::Gt, Task::PushT, 1), None);
+    }
+
+    #[test]
+    fn an_impossible_object_count_fails_before_any_stage() {
+        let mut s = sizes(Preset::Quick);
+        check_envs(&build_plan(&s)).expect("the quick plan builds");
+        s.objects = vec![1, 12];
+        let e = format!("{:#}", check_envs(&build_plan(&s)).expect_err("12 objects"));
+        assert!(e.contains("--objects") && e.contains("12 objects"), "{e}");
+    }
+
+    #[test]
+    fn records_and_progress_are_read_from_the_stage_directory() {
+        let tmp = tempfile::tempdir().expect("tempdir");
+        let dir = tmp.path();
+        let s = sizes(Preset::Quick);
+        let plan = build_plan(&s);
+        let policy = plan.iter().find(|st| st.kind == "policy").expect("a policy stage");
+        let dlp = plan.iter().find(|st| st.kind == "dlp").expect("a DLP stage");
+        // Nothing there yet: not finished, nothing done.
+        assert!(read_record(dir).expect("no record").is_none());
+        assert_eq!((progress(policy, dir, &s), progress(dlp, dir, &s)), (0.0, 0.0));
+        // A policy checkpoint a quarter of the way in, a DLP one half way.
+        std::fs::write(dir.join("trainer.json"), br#"{"step": 5000}"#).expect("write");
+        std::fs::create_dir_all(dir.join("checkpoint")).expect("mkdir");
+        std::fs::write(dir.join("checkpoint/trainer.json"), br#"{"epoch": 3}"#).expect("write");
+        assert_eq!(progress(policy, dir, &s), 0.25);
+        assert_eq!(progress(dlp, dir, &s), 0.5);
+        assert_eq!(progress(&plan[0], dir, &s), 0.0, "an image stage has no checkpoint");
+        // A record that does not parse is an error naming the file, not a stage to redo.
+        std::fs::write(dir.join(STAGE_FILE), b"{ torn").expect("write");
+        let e = format!("{:#}", read_record(dir).expect_err("torn record"));
+        assert!(e.contains(STAGE_FILE), "{e}");
     }
 }

@@ -10,7 +10,6 @@ use crate::diffusion::{DenoiseNet, Diffusion};
 use crate::windows::Windows;
 use candle_core::{Device, Result, Tensor, Var};
 use candle_nn::VarMap;
-use ec_data::atomic::temp_path;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
@@ -294,17 +293,6 @@ impl Trainer {
             map.insert(format!("adam_m.{name}"), self.adam.m[k].clone());
             map.insert(format!("adam_v.{name}"), self.adam.v[k].clone());
         }
-        // The step travels with the weights too: an evaluation that reads only this file knows
-        // which checkpoint it evaluated, and a load can tell a torn checkpoint (a crash between
-        // the two renames) from a whole one.
-        map.insert(
-            STEP_TENSOR.into(),
-            ec_kernels::checkpoint::step_tensor(self.step, &Device::Cpu)?,
-        );
-        let path = dir.join(TRAINER_TENSORS);
-        let tmp = temp_path(&path);
-        candle_core::safetensors::save(&map, &tmp)?;
-        std::fs::rename(&tmp, &path)?;
         let state = TrainerState {
             format: TRAINER_FORMAT.into(),
             version: 1,
@@ -316,14 +304,25 @@ impl Trainer {
             train: self.cfg.clone(),
         };
         let json = serde_json::to_vec_pretty(&state).map_err(candle_core::Error::wrap)?;
-        ec_data::atomic::write_atomic(&dir.join(TRAINER_STATE), &json)?;
-        Ok(())
+        // The step travels with the weights too (`ec_kernels::checkpoint::save`): an evaluation
+        // that reads only the tensors knows which checkpoint it evaluated.
+        let (tp, sp) = (dir.join(TRAINER_TENSORS), dir.join(TRAINER_STATE));
+        ec_kernels::checkpoint::save(map, self.step, &tp, &sp, &json)
+    }
+
+    /// Whether `dir` holds a checkpoint to resume, after finishing or discarding a save that a
+    /// crash cut short (`ec_kernels::checkpoint::settle`).
+    pub fn saved(dir: &Path) -> Result<bool> {
+        let sp = dir.join(TRAINER_STATE);
+        ec_kernels::checkpoint::settle(&dir.join(TRAINER_TENSORS), &sp)?;
+        Ok(sp.exists())
     }
 
     /// Restores a trainer saved by [`Trainer::save`] into `varmap` (which must hold the same
     /// parameters). Errors name the file and the parameter.
     pub fn load(dir: &Path, varmap: &VarMap, dev: &Device) -> Result<Self> {
         let sp = dir.join(TRAINER_STATE);
+        ec_kernels::checkpoint::settle(&dir.join(TRAINER_TENSORS), &sp)?;
         let bytes = std::fs::read(&sp)
             .map_err(|e| candle_core::Error::msg(format!("{}: {e}", sp.display())))?;
         let state: TrainerState = serde_json::from_slice(&bytes)

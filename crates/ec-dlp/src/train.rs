@@ -323,17 +323,6 @@ impl Trainer {
             map.insert(format!("adam_m.{name}"), self.m[k].clone());
             map.insert(format!("adam_v.{name}"), self.v[k].clone());
         }
-        // The step, so that a load can tell these tensors from another step's trainer.json
-        // (a crash between the two renames).
-        let dev = self.vars.first().map_or(Device::Cpu, |v| v.device().clone());
-        map.insert(
-            ec_kernels::checkpoint::STEP_TENSOR.into(),
-            ec_kernels::checkpoint::step_tensor(self.step, &dev)?,
-        );
-        let path = dir.join(TRAINER_TENSORS);
-        let tmp = temp_path(&path);
-        candle_core::safetensors::save(&map, &tmp)?;
-        std::fs::rename(&tmp, &path).map_err(|e| err(&path, e))?;
         let state = TrainerState {
             format: TRAINER_FORMAT.into(),
             version: VERSION,
@@ -349,14 +338,25 @@ impl Trainer {
             config: self.cfg.clone(),
         };
         let json = serde_json::to_vec_pretty(&state).map_err(candle_core::Error::wrap)?;
-        write_atomic(&dir.join(TRAINER_STATE), &json)?;
-        Ok(())
+        // The tensors carry the step too, so that a load can tell them from another step's
+        // trainer.json.
+        let (tp, sp) = (dir.join(TRAINER_TENSORS), dir.join(TRAINER_STATE));
+        ec_kernels::checkpoint::save(map, self.step, &tp, &sp, &json)
+    }
+
+    /// Whether `dir` holds a checkpoint to resume, after finishing or discarding a save that a
+    /// crash cut short (`ec_kernels::checkpoint::settle`).
+    pub fn saved(dir: &Path) -> Result<bool> {
+        let sp = dir.join(TRAINER_STATE);
+        ec_kernels::checkpoint::settle(&dir.join(TRAINER_TENSORS), &sp)?;
+        Ok(sp.exists())
     }
 
     /// Restores a checkpoint written by [`Trainer::save`]: builds the model from the saved
     /// config and sets its weights. Errors name the file and the field or parameter.
     pub fn load(dir: &Path, dev: &Device) -> Result<(Self, VarMap, Dlp)> {
         let sp = dir.join(TRAINER_STATE);
+        ec_kernels::checkpoint::settle(&dir.join(TRAINER_TENSORS), &sp)?;
         let bytes = std::fs::read(&sp).map_err(|e| err(&sp, e))?;
         let st: TrainerState = serde_json::from_slice(&bytes).map_err(|e| err(&sp, e))?;
         if st.format != TRAINER_FORMAT || st.version != VERSION {
