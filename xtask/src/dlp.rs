@@ -1000,7 +1000,7 @@ pub fn dlp_eval(a: DlpEvalArgs) -> Result<()> {
 
 #[cfg(test)]
 mod tests {
-    use super::{MeanOffset, colour_centroid, colour_visible, config_differences};
+    use super::{MeanOffset, colour_centroid, colour_visible, config_differences, trim_log};
 
     /// A 5×5 CHW image: grey table (0.8) with one pixel of `rgb` at (row, col).
     fn image_with(row: usize, col: usize, rgb: [f32; 3]) -> Vec<u8> {
@@ -1057,5 +1057,31 @@ mod tests {
         b.batch = 8;
         let d = config_differences(&a, &b).expect("objects");
         assert_eq!(d, ["batch (16, not 8)", "fast_lr (0.001, not 0.002)"]);
+    }
+
+    #[test]
+    fn a_resumed_log_keeps_what_the_checkpoint_has_done() {
+        let tmp = tempfile::tempdir().expect("tempdir");
+        let log = tmp.path().join("log.jsonl");
+        let lines = [
+            r#"{"step": 100, "total": 1.0}"#,
+            r#"{"step": 200, "total": 0.9}"#,
+            r#"{"step": 200, "val_loss": 0.8}"#,
+            r#"{"step": 300, "total": 0.7}"#,
+        ];
+        let write = || std::fs::write(&log, lines.join("\n") + "\n").expect("write");
+        let read = || std::fs::read_to_string(&log).expect("read");
+        // Checkpoint at the end of an epoch (after its validation): the validation line stays.
+        write();
+        trim_log(&log, 200, false).expect("trim");
+        assert_eq!(read(), lines[..3].join("\n") + "\n");
+        // Checkpoint at step 200 inside the epoch: the validation line is a cut run's.
+        write();
+        trim_log(&log, 200, true).expect("trim");
+        assert_eq!(read(), lines[..2].join("\n") + "\n");
+        // A fresh start keeps nothing.
+        write();
+        trim_log(&log, 0, true).expect("trim");
+        assert_eq!(read(), "");
     }
 }
