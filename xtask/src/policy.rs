@@ -129,6 +129,30 @@ fn write_loss_plot(dir: &std::path::Path) -> Result<()> {
     Ok(())
 }
 
+/// The schedule changes a resume may make (see `TrainConfig::resumable_as`), one phrase each.
+fn schedule_changes(from: &TrainConfig, to: &TrainConfig) -> Vec<String> {
+    let decay = |d: &Option<LrDecay>| match d {
+        None => "none".to_string(),
+        Some(d) => format!("steps {}–{} down to {:.3e}", d.start, d.end, d.final_lr),
+    };
+    let grow = |g: &Option<Grow>| match g {
+        None => "none".to_string(),
+        Some(g) => format!("{} micro-batches per step from step {}", g.accumulate, g.start),
+    };
+    let mut out = Vec::new();
+    if from.lr_decay != to.lr_decay {
+        out.push(format!(
+            "learning-rate decay: {} -> {}",
+            decay(&from.lr_decay),
+            decay(&to.lr_decay)
+        ));
+    }
+    if from.grow != to.grow {
+        out.push(format!("batch growth: {} -> {}", grow(&from.grow), grow(&to.grow)));
+    }
+    out
+}
+
 pub fn train(a: TrainArgs) -> Result<()> {
     let dev = Device::Cpu;
     let ds = Dataset::open_unverified(&a.data)
@@ -259,12 +283,9 @@ pub fn train(a: TrainArgs) -> Result<()> {
                 train_cfg
             );
         }
-        if (t.cfg.lr_decay, t.cfg.grow) != (train_cfg.lr_decay, train_cfg.grow) {
-            println!(
-                "learning-rate decay {:?} -> {:?}, batch growth {:?} -> {:?} (no step taken so \
-                 far is affected)",
-                t.cfg.lr_decay, train_cfg.lr_decay, t.cfg.grow, train_cfg.grow
-            );
+        let changes = schedule_changes(&t.cfg, &train_cfg);
+        if !changes.is_empty() {
+            println!("{} (no step taken so far is affected)", changes.join("; "));
             t.cfg = train_cfg.clone();
         }
         println!("resuming {} at step {}", a.out.display(), t.step);
@@ -649,6 +670,22 @@ mod tests {
     use super::*;
     use ec_sim_push::rollout::{self, Existing, PolicyKind};
     use ec_sim_push::{PushEnvConfig, Task};
+
+    #[test]
+    fn a_resume_names_only_the_schedules_it_changes() {
+        let a = TrainConfig::paper();
+        let mut b = a.clone();
+        assert!(schedule_changes(&a, &b).is_empty());
+        b.lr_decay = Some(LrDecay { start: 20_000, end: 26_000, final_lr: 6e-5 });
+        assert_eq!(
+            schedule_changes(&a, &b),
+            vec!["learning-rate decay: none -> steps 20000–26000 down to 6.000e-5".to_string()]
+        );
+        b.grow = Some(Grow { start: 12_000, accumulate: 4 });
+        let c = schedule_changes(&a, &b);
+        assert_eq!(c.len(), 2);
+        assert_eq!(c[1], "batch growth: none -> 4 micro-batches per step from step 12000");
+    }
 
     fn train_args(data: &std::path::Path, out: &std::path::Path, steps: usize) -> TrainArgs {
         TrainArgs {
