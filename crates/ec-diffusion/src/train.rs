@@ -313,9 +313,7 @@ impl Trainer {
     /// Whether `dir` holds a checkpoint to resume, after finishing or discarding a save that a
     /// crash cut short (`ec_kernels::checkpoint::settle`).
     pub fn saved(dir: &Path) -> Result<bool> {
-        let sp = dir.join(TRAINER_STATE);
-        ec_kernels::checkpoint::settle(&dir.join(TRAINER_TENSORS), &sp)?;
-        Ok(sp.exists())
+        ec_kernels::checkpoint::saved(&dir.join(TRAINER_TENSORS), &dir.join(TRAINER_STATE))
     }
 
     /// Restores a trainer saved by [`Trainer::save`] into `varmap` (which must hold the same
@@ -659,7 +657,8 @@ mod tests {
         let tensors =
             candle_core::safetensors::load(new.path().join(TRAINER_TENSORS), &dev).expect("load");
         assert_eq!(step_of(&tensors), Some(Ok(2)));
-        // The weights of step 2 beside the state of step 1: a crash between the two renames.
+        // The weights of step 2 beside the state of step 1 and nothing pending: one file copied
+        // over from another run.
         std::fs::copy(new.path().join(TRAINER_TENSORS), old.path().join(TRAINER_TENSORS))
             .expect("copy");
         let err = Trainer::load(old.path(), &model(&s.net_cfg, 3).0, &dev)
@@ -668,6 +667,14 @@ mod tests {
         assert!(err.to_string().contains("torn"), "{err}");
         assert!(err.to_string().contains("step 2"), "{err}");
         Trainer::load(new.path(), &model(&s.net_cfg, 3).0, &dev).expect("a whole one loads");
+        // The same with step 2's state pending: what a kill between the save's last two renames
+        // leaves. The resume finishes the save.
+        let pending = ec_data::atomic::pending_path(&old.path().join(TRAINER_STATE));
+        std::fs::copy(new.path().join(TRAINER_STATE), &pending).expect("copy");
+        assert!(Trainer::saved(old.path()).expect("settle"));
+        assert!(!pending.exists());
+        let t = Trainer::load(old.path(), &model(&s.net_cfg, 3).0, &dev).expect("finished save");
+        assert_eq!(t.step, 2);
     }
 
     #[test]

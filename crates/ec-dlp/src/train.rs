@@ -347,9 +347,7 @@ impl Trainer {
     /// Whether `dir` holds a checkpoint to resume, after finishing or discarding a save that a
     /// crash cut short (`ec_kernels::checkpoint::settle`).
     pub fn saved(dir: &Path) -> Result<bool> {
-        let sp = dir.join(TRAINER_STATE);
-        ec_kernels::checkpoint::settle(&dir.join(TRAINER_TENSORS), &sp)?;
-        Ok(sp.exists())
+        ec_kernels::checkpoint::saved(&dir.join(TRAINER_TENSORS), &dir.join(TRAINER_STATE))
     }
 
     /// Restores a checkpoint written by [`Trainer::save`]: builds the model from the saved

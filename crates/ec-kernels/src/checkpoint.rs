@@ -23,6 +23,13 @@ pub fn save(
         .map_err(|e| candle_core::Error::msg(format!("{}: {e}", state_path.display())))
 }
 
+/// Whether a checkpoint is there to resume from, once [`settle`] has finished or discarded a
+/// save a crash cut short.
+pub fn saved(tensors_path: &Path, state_path: &Path) -> Result<bool> {
+    settle(tensors_path, state_path)?;
+    Ok(state_path.exists())
+}
+
 /// Finishes or discards a [`save`] a crash cut short (`ec_data::atomic::settle_pair`): the
 /// pending state replaces `state_path` when the tensors at `tensors_path` are of its step.
 /// Loaders call it before they read either file.
