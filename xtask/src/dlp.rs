@@ -14,7 +14,7 @@ use std::path::{Path, PathBuf};
 use std::time::Instant;
 
 /// Layout of a DLP training directory.
-const CHECKPOINT_DIR: &str = "checkpoint";
+pub(crate) const CHECKPOINT_DIR: &str = "checkpoint";
 const BEST_DIR: &str = "best";
 const LAST_DIR: &str = "last";
 const LOG_FILE: &str = "log.jsonl";
@@ -183,11 +183,11 @@ fn write_loss_plot(dir: &Path) -> Result<()> {
     Ok(())
 }
 
-/// Keeps the log lines of steps a checkpoint covers (a killed run may have logged past it).
-/// Keeps the lines of the log at `path` up to `step`, the checkpoint's. `mid_epoch`: the
+/// Keeps the lines of the log at `path` up to `step`, the checkpoint's (a killed run may have
+/// logged past it; `step` 0 empties it), for the DLP and policy trainers. `mid_epoch`: the
 /// checkpoint is inside an epoch, so a validation line at `step` itself came from a run cut
 /// after validating and before checkpointing, and the resumed run will write it again.
-fn trim_log(path: &Path, step: usize, mid_epoch: bool) -> Result<()> {
+pub(crate) fn trim_log(path: &Path, step: usize, mid_epoch: bool) -> Result<()> {
     let Ok(text) = std::fs::read_to_string(path) else { return Ok(()) };
     let kept: Vec<&str> = text
         .lines()

@@ -307,21 +307,7 @@ pub fn train(a: TrainArgs) -> Result<()> {
     // The log keeps only lines up to the checkpoint, so a resumed run's log matches an
     // uninterrupted one.
     let log_path = a.out.join("log.jsonl");
-    let kept: Vec<String> = std::fs::read_to_string(&log_path)
-        .unwrap_or_default()
-        .lines()
-        .filter(|l| {
-            serde_json::from_str::<serde_json::Value>(l)
-                .ok()
-                .and_then(|v| v["step"].as_u64())
-                .is_some_and(|s| s as usize <= trainer.step)
-        })
-        .map(str::to_string)
-        .collect();
-    ec_data::atomic::write_atomic(
-        &log_path,
-        (kept.join("\n") + if kept.is_empty() { "" } else { "\n" }).as_bytes(),
-    )?;
+    crate::dlp::trim_log(&log_path, trainer.step, false)?;
     let mut log = std::fs::OpenOptions::new().append(true).create(true).open(&log_path)?;
     println!(
         "training on {} windows of {} ({} parameters)",

@@ -876,8 +876,12 @@ fn read_record(dir: &Path) -> Result<Option<StageRecord>> {
 /// finished epochs over its epochs.
 fn progress(st: &Stage, dir: &Path, s: &Sizes) -> f64 {
     let (state, key, total) = match &st.job {
-        Job::Train { steps, .. } => (dir.join("trainer.json"), "step", *steps),
-        Job::Dlp { .. } => (dir.join("checkpoint").join("trainer.json"), "epoch", s.dlp_epochs),
+        Job::Train { steps, .. } => (dir.join(ec_diffusion::train::TRAINER_STATE), "step", *steps),
+        Job::Dlp { .. } => (
+            dir.join(crate::dlp::CHECKPOINT_DIR).join(ec_dlp::train::TRAINER_STATE),
+            "epoch",
+            s.dlp_epochs,
+        ),
         _ => return 0.0,
     };
     let done = std::fs::read(&state)
