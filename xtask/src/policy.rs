@@ -38,6 +38,44 @@ pub enum NetPreset {
     Tiny,
 }
 
+/// The planning horizon of every policy `train` builds (the original's 5).
+const HORIZON: usize = 5;
+
+/// The network `train` builds for `preset` on entities of this shape, before `--width`,
+/// `--layers` and `--heads`.
+fn net_config(
+    preset: NetPreset,
+    action_dim: usize,
+    views: usize,
+    entities: usize,
+    features: usize,
+) -> ec_transformer::Config {
+    let (ad, v, k, f) = (action_dim, views, entities, features);
+    let mut c = match preset {
+        NetPreset::Cpu => ec_transformer::Config::cpu(ad, v, k, f),
+        NetPreset::Paper => ec_transformer::Config::paper(ad, v, k, f),
+        NetPreset::PaperLarge => ec_transformer::Config::paper_large(ad, v, k, f),
+        NetPreset::Tiny => {
+            let mut c = ec_transformer::Config::cpu(ad, v, k, f);
+            (c.width, c.hidden, c.layers, c.heads) = (32, 32, 1, 2);
+            c
+        }
+    };
+    c.horizon = HORIZON;
+    c
+}
+
+/// The defaults `train` starts from for `preset` (network, diffusion and optimisation
+/// settings, on placeholder entity shapes), before any flag changes them. A cached
+/// policy keyed on this is retrained when a default in the code changes.
+pub fn train_defaults(preset: NetPreset) -> serde_json::Value {
+    serde_json::json!({
+        "net": net_config(preset, 1, 1, 1, 1),
+        "diffusion": DiffusionConfig::paper(HORIZON, 1, 1),
+        "train": TrainConfig::paper(),
+    })
+}
+
 #[derive(Args, Debug)]
 pub struct TrainArgs {
     /// Episode dataset (from `collect --policy expert`).
@@ -181,7 +219,7 @@ pub fn train(a: TrainArgs) -> Result<()> {
             (f, Some(s))
         }
     };
-    let horizon = 5;
+    let horizon = HORIZON;
     let mut train_cfg = TrainConfig::paper();
     if let Some(lr) = a.lr {
         if !(lr > 0.0 && lr.is_finite()) {
@@ -232,17 +270,7 @@ pub fn train(a: TrainArgs) -> Result<()> {
         Some(s) => (s.particles[0], a.topk.or(a.first).unwrap_or(s.particles[1]), s.particles[2]),
     };
     let ad = data.action_dim;
-    let mut net_cfg = match a.preset {
-        NetPreset::Cpu => ec_transformer::Config::cpu(ad, views, k, f),
-        NetPreset::Paper => ec_transformer::Config::paper(ad, views, k, f),
-        NetPreset::PaperLarge => ec_transformer::Config::paper_large(ad, views, k, f),
-        NetPreset::Tiny => {
-            let mut c = ec_transformer::Config::cpu(ad, views, k, f);
-            (c.width, c.hidden, c.layers, c.heads) = (32, 32, 1, 2);
-            c
-        }
-    };
-    net_cfg.horizon = horizon;
+    let mut net_cfg = net_config(a.preset, ad, views, k, f);
     if let Some(w) = a.width {
         (net_cfg.width, net_cfg.hidden) = (w, w);
     }
@@ -656,6 +684,18 @@ mod tests {
     use super::*;
     use ec_sim_push::rollout::{self, Existing, PolicyKind};
     use ec_sim_push::{PushEnvConfig, Task};
+
+    #[test]
+    fn train_defaults_are_the_configs_train_starts_from() {
+        let d = train_defaults(NetPreset::Cpu);
+        assert_eq!(d["net"]["width"], 128);
+        assert_eq!(d["net"]["horizon"], HORIZON);
+        assert_eq!(d["train"]["lr"], TrainConfig::paper().lr);
+        assert_eq!(d["diffusion"]["horizon"], HORIZON);
+        // Presets sharing everything but the network still differ.
+        assert_ne!(d, train_defaults(NetPreset::Tiny));
+        assert_eq!(d["train"], train_defaults(NetPreset::Tiny)["train"]);
+    }
 
     #[test]
     fn a_resume_names_only_the_schedules_it_changes() {

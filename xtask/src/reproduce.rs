@@ -465,7 +465,7 @@ fn build_plan(s: &Sizes) -> Vec<Stage> {
                     st.push(Stage {
                         kind: "policy",
                         label: format!("{}-{}-seed{seed}", method.key(), env_label(c)),
-                        config: json!({"data": hash_of(&st, data), "dlp": (method == Method::Dlp).then(|| dlp.map(|d| hash_of(&st, d))), "method": method, "net": format!("{:?}", s.net), "steps": steps, "batch": s.train_batch, "grow": s.train_grow, "first": first, "lr": s.train_lr, "idle_tail": s.idle_tail, "seed": 42 + seed}),
+                        config: json!({"data": hash_of(&st, data), "dlp": (method == Method::Dlp).then(|| dlp.map(|d| hash_of(&st, d))), "method": method, "net": format!("{:?}", s.net), "defaults": crate::policy::train_defaults(s.net), "steps": steps, "batch": s.train_batch, "grow": s.train_grow, "first": first, "lr": s.train_lr, "idle_tail": s.idle_tail, "seed": 42 + seed}),
                         resumable: true,
                         est_secs: windows as f64 * tok * per_tok,
                         job: Job::Train {
