@@ -435,6 +435,10 @@ pub struct EvalReport {
     pub episodes: usize,
     pub seed: u64,
     pub sampler: Sampler,
+    /// Where the evaluation environment differs from the training data's, as
+    /// `path: training → evaluation` (generalisation runs differ on purpose).
+    #[serde(default)]
+    pub env_differences: Vec<String>,
     pub seconds: f64,
     pub summary: MetricsSummary,
     pub per_episode: Vec<EpisodeMetrics>,
@@ -454,6 +458,34 @@ fn plan_seed(s0: u64, t: usize) -> u64 {
     s0 ^ (t as u64).wrapping_mul(0x9e37_79b9)
 }
 
+/// The leaves where two JSON configurations differ, as `path: a → b` (objects are compared key
+/// by key, anything else as a whole; a key on one side only shows as `absent`).
+fn config_differences(path: &str, a: &serde_json::Value, b: &serde_json::Value) -> Vec<String> {
+    use serde_json::Value;
+    match (a, b) {
+        (Value::Object(x), Value::Object(y)) => {
+            let mut keys: Vec<&String> = x.keys().chain(y.keys()).collect();
+            keys.sort();
+            keys.dedup();
+            keys.into_iter()
+                .flat_map(|k| {
+                    let p = if path.is_empty() { k.clone() } else { format!("{path}.{k}") };
+                    match (x.get(k), y.get(k)) {
+                        (Some(u), Some(v)) => config_differences(&p, u, v),
+                        (u, v) => {
+                            let show =
+                                |w: Option<&Value>| w.map_or("absent".into(), |w| w.to_string());
+                            vec![format!("{p}: {} → {}", show(u), show(v))]
+                        }
+                    }
+                })
+                .collect()
+        }
+        _ if a == b => Vec::new(),
+        _ => vec![format!("{path}: {a} → {b}")],
+    }
+}
+
 fn planar_views(px: &[u8], res: usize) -> Result<Vec<image::RgbImage>> {
     Ok(ec_render::io::planar_batch_to_images(px, res as u32)?)
 }
@@ -470,6 +502,16 @@ pub fn eval_policy(a: &EvalArgs) -> Result<EvalReport> {
         policy.spec.sampler = Sampler::Ddim(k);
     }
     let cfg = a.env.config()?;
+    let env_differences = match &policy.spec.env {
+        serde_json::Value::Null => Vec::new(),
+        train => config_differences("", train, &serde_json::to_value(&cfg)?),
+    };
+    if !env_differences.is_empty() {
+        eprintln!(
+            "note: this environment differs from the one of the policy's training data: {}",
+            env_differences.join(", ")
+        );
+    }
     let out = a.out.clone().unwrap_or_else(|| {
         a.policy.join(format!("eval-{}-{}-seed{}", cfg.task.name(), cfg.num_objects, a.seed))
     });
@@ -641,6 +683,7 @@ pub fn eval_policy(a: &EvalArgs) -> Result<EvalReport> {
         episodes: a.episodes,
         seed: a.seed,
         sampler: policy.spec.sampler,
+        env_differences,
         seconds: t0.elapsed().as_secs_f64(),
         summary,
         per_episode: metrics,
@@ -684,6 +727,23 @@ mod tests {
     use super::*;
     use ec_sim_push::rollout::{self, Existing, PolicyKind};
     use ec_sim_push::{PushEnvConfig, Task};
+
+    #[test]
+    fn config_differences_name_each_changed_leaf() {
+        let a = serde_json::json!({"num_objects": 1, "physics": {"dt": 0.01, "g": -9.8}, "old": 1});
+        let b =
+            serde_json::json!({"num_objects": 2, "physics": {"dt": 0.01, "g": -9.0}, "new": [1]});
+        assert_eq!(
+            config_differences("", &a, &b),
+            [
+                "new: absent → [1]",
+                "num_objects: 1 → 2",
+                "old: 1 → absent",
+                "physics.g: -9.8 → -9.0"
+            ]
+        );
+        assert!(config_differences("", &a, &a).is_empty());
+    }
 
     #[test]
     fn train_defaults_are_the_configs_train_starts_from() {
@@ -794,6 +854,7 @@ mod tests {
         let r = eval_policy(&args).expect("eval");
         assert_eq!((r.input.as_str(), r.per_episode.len()), ("gt", 2));
         assert_eq!(r.policy_step, Some(4), "the report names the evaluated checkpoint");
+        assert_eq!(r.env_differences, ["episode_len: 6 → 3"], "collected with 6 steps");
         assert!(tmp.path().join("eval").join(EVAL_JSON).exists());
         assert_eq!(r.gifs, ["episode0.gif"]);
         assert!(tmp.path().join("eval/episode0.gif").exists());
