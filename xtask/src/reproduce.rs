@@ -177,7 +177,8 @@ fn sizes(p: Preset) -> Sizes {
         // pixels"): the DLP of `runs/dlp-app3` (random images of 3–6 cubes, 6 epochs with a
         // 500 + 1,500-step schedule), 500 / 2,000 demonstrations, and a cpu-net policy on each
         // view's first 12 / 16 particles with micro-batch 16, lr 6e-4 and idle tail 3, twice the
-        // windows per step from step 12,000 (on 1-cube ground truth: 0.90 at 20,000 steps).
+        // windows per step from step 6,000, 28,000 steps (on 1-cube ground truth: 0.979 / 0.958;
+        // at 20,000 steps only 0.906 / 0.875, and from pixels 0.82–0.84 with growth from 12,000).
         Preset::Quick => Sizes {
             tasks: vec![Task::PushCube],
             objects: vec![1, 2],
@@ -194,9 +195,9 @@ fn sizes(p: Preset) -> Sizes {
             dlp_schedule: Some((500, 1500)),
             demos: PerCount(&[500, 2000]),
             net: NetPreset::Cpu,
-            train_steps: PerCount(&[20_000]),
+            train_steps: PerCount(&[28_000]),
             train_batch: Some(16),
-            train_grow: Some(12_000),
+            train_grow: Some(6_000),
             first: Some(PerCount(&[12, 16])),
             train_lr: Some(6e-4),
             idle_tail: Some(3),
@@ -1178,7 +1179,9 @@ mod tests {
         assert!(read_record(dir).expect("no record").is_none());
         assert_eq!((progress(policy, dir, &s), progress(dlp, dir, &s)), (0.0, 0.0));
         // A policy checkpoint a quarter of the way in, a DLP one half way.
-        std::fs::write(dir.join("trainer.json"), br#"{"step": 5000}"#).expect("write");
+        let quarter = s.train_steps.at(1) / 4;
+        std::fs::write(dir.join("trainer.json"), format!(r#"{{"step": {quarter}}}"#))
+            .expect("write");
         std::fs::create_dir_all(dir.join("checkpoint")).expect("mkdir");
         std::fs::write(dir.join("checkpoint/trainer.json"), br#"{"epoch": 3}"#).expect("write");
         assert_eq!(progress(policy, dir, &s), 0.25);
