@@ -139,21 +139,15 @@ impl TrainDlpArgs {
     }
 }
 
-/// The config fields in which `b` differs from `a` (`fast_modules` compared as a set).
+/// The config fields in which `b` differs from `a`, as `field: a → b` (`fast_modules`
+/// compared as a set).
 fn config_differences(a: &Config, b: &Config) -> Result<Vec<String>> {
-    let json = |c: &Config| -> Result<serde_json::Map<String, serde_json::Value>> {
+    let json = |c: &Config| -> Result<serde_json::Value> {
         let mut c = c.clone();
         c.fast_modules.sort();
-        match serde_json::to_value(&c)? {
-            serde_json::Value::Object(m) => Ok(m),
-            _ => bail!("a DLP config serialises to an object"),
-        }
+        Ok(serde_json::to_value(&c)?)
     };
-    let (a, b) = (json(a)?, json(b)?);
-    Ok(a.iter()
-        .filter(|(k, v)| b.get(*k) != Some(v))
-        .map(|(k, v)| format!("{k} ({v}, not {})", b[k]))
-        .collect())
+    Ok(crate::configs::differences(&json(a)?, &json(b)?))
 }
 
 fn open_all(paths: &[PathBuf]) -> Result<Vec<Dataset>> {
@@ -218,7 +212,7 @@ pub fn train_dlp(a: TrainDlpArgs) -> Result<()> {
         a.override_config(&mut asked);
         let mut differ = config_differences(&t.cfg, &asked)?;
         if t.seed != a.seed {
-            differ.push(format!("seed ({}, not {})", t.seed, a.seed));
+            differ.push(format!("seed: {} → {}", t.seed, a.seed));
         }
         if !differ.is_empty() {
             bail!(
@@ -1056,7 +1050,7 @@ mod tests {
         b.fast_lr = Some(2e-3);
         b.batch = 8;
         let d = config_differences(&a, &b).expect("objects");
-        assert_eq!(d, ["batch (16, not 8)", "fast_lr (0.001, not 0.002)"]);
+        assert_eq!(d, ["batch: 16 → 8", "fast_lr: 0.001 → 0.002"]);
     }
 
     #[test]

@@ -6,6 +6,7 @@
 
 mod bench;
 mod collect;
+mod configs;
 mod dlp;
 mod kitchen;
 mod pixels;

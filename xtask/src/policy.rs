@@ -458,34 +458,6 @@ fn plan_seed(s0: u64, t: usize) -> u64 {
     s0 ^ (t as u64).wrapping_mul(0x9e37_79b9)
 }
 
-/// The leaves where two JSON configurations differ, as `path: a → b` (objects are compared key
-/// by key, anything else as a whole; a key on one side only shows as `absent`).
-fn config_differences(path: &str, a: &serde_json::Value, b: &serde_json::Value) -> Vec<String> {
-    use serde_json::Value;
-    match (a, b) {
-        (Value::Object(x), Value::Object(y)) => {
-            let mut keys: Vec<&String> = x.keys().chain(y.keys()).collect();
-            keys.sort();
-            keys.dedup();
-            keys.into_iter()
-                .flat_map(|k| {
-                    let p = if path.is_empty() { k.clone() } else { format!("{path}.{k}") };
-                    match (x.get(k), y.get(k)) {
-                        (Some(u), Some(v)) => config_differences(&p, u, v),
-                        (u, v) => {
-                            let show =
-                                |w: Option<&Value>| w.map_or("absent".into(), |w| w.to_string());
-                            vec![format!("{p}: {} → {}", show(u), show(v))]
-                        }
-                    }
-                })
-                .collect()
-        }
-        _ if a == b => Vec::new(),
-        _ => vec![format!("{path}: {a} → {b}")],
-    }
-}
-
 fn planar_views(px: &[u8], res: usize) -> Result<Vec<image::RgbImage>> {
     Ok(ec_render::io::planar_batch_to_images(px, res as u32)?)
 }
@@ -504,7 +476,7 @@ pub fn eval_policy(a: &EvalArgs) -> Result<EvalReport> {
     let cfg = a.env.config()?;
     let env_differences = match &policy.spec.env {
         serde_json::Value::Null => Vec::new(),
-        train => config_differences("", train, &serde_json::to_value(&cfg)?),
+        train => crate::configs::differences(train, &serde_json::to_value(&cfg)?),
     };
     if !env_differences.is_empty() {
         eprintln!(
@@ -727,23 +699,6 @@ mod tests {
     use super::*;
     use ec_sim_push::rollout::{self, Existing, PolicyKind};
     use ec_sim_push::{PushEnvConfig, Task};
-
-    #[test]
-    fn config_differences_name_each_changed_leaf() {
-        let a = serde_json::json!({"num_objects": 1, "physics": {"dt": 0.01, "g": -9.8}, "old": 1});
-        let b =
-            serde_json::json!({"num_objects": 2, "physics": {"dt": 0.01, "g": -9.0}, "new": [1]});
-        assert_eq!(
-            config_differences("", &a, &b),
-            [
-                "new: absent → [1]",
-                "num_objects: 1 → 2",
-                "old: 1 → absent",
-                "physics.g: -9.8 → -9.0"
-            ]
-        );
-        assert!(config_differences("", &a, &a).is_empty());
-    }
 
     #[test]
     fn train_defaults_are_the_configs_train_starts_from() {
