@@ -219,7 +219,6 @@ pub fn train(a: TrainArgs) -> Result<()> {
             (f, Some(s))
         }
     };
-    let horizon = HORIZON;
     let mut train_cfg = TrainConfig::paper();
     if let Some(lr) = a.lr {
         if !(lr > 0.0 && lr.is_finite()) {
@@ -257,7 +256,7 @@ pub fn train(a: TrainArgs) -> Result<()> {
         }
         train_cfg.grow = Some(Grow { start, accumulate });
     }
-    let data = Windows::load_with_idle_tail(&ds, &fields, horizon, train_cfg.idle_tail)
+    let data = Windows::load_with_idle_tail(&ds, &fields, HORIZON, train_cfg.idle_tail)
         .with_context(|| format!("windows of {}", a.data.display()))?;
     let (views, k, f) = match &dlp_source {
         None => {
@@ -277,7 +276,7 @@ pub fn train(a: TrainArgs) -> Result<()> {
     net_cfg.layers = a.layers.unwrap_or(net_cfg.layers);
     net_cfg.heads = a.heads.unwrap_or(net_cfg.heads);
     net_cfg.validate().map_err(|e| anyhow::anyhow!("--width/--layers/--heads: {e}"))?;
-    let diffusion_cfg = DiffusionConfig::paper(horizon, ad, views * k * f);
+    let diffusion_cfg = DiffusionConfig::paper(HORIZON, ad, views * k * f);
     let diffusion = Diffusion::new(diffusion_cfg.clone(), &dev)?;
     let varmap = VarMap::new();
     let net =
