@@ -177,28 +177,6 @@ fn write_loss_plot(dir: &Path) -> Result<()> {
     Ok(())
 }
 
-/// Keeps the lines of the log at `path` up to `step`, the checkpoint's (a killed run may have
-/// logged past it; `step` 0 empties it), for the DLP and policy trainers. `mid_epoch`: the
-/// checkpoint is inside an epoch, so a validation line at `step` itself came from a run cut
-/// after validating and before checkpointing, and the resumed run will write it again.
-pub(crate) fn trim_log(path: &Path, step: usize, mid_epoch: bool) -> Result<()> {
-    let Ok(text) = std::fs::read_to_string(path) else { return Ok(()) };
-    let kept: Vec<&str> = text
-        .lines()
-        .filter(|l| {
-            let Ok(v) = serde_json::from_str::<serde_json::Value>(l) else { return false };
-            let Some(s) = v["step"].as_u64().map(|s| s as usize) else { return false };
-            s < step || (s == step && !(mid_epoch && v.get("val_loss").is_some()))
-        })
-        .collect();
-    let mut out = kept.join("\n");
-    if !out.is_empty() {
-        out.push('\n');
-    }
-    ec_data::atomic::write_atomic(path, out.as_bytes())?;
-    Ok(())
-}
-
 pub fn train_dlp(a: TrainDlpArgs) -> Result<()> {
     pin_threads();
     let dev = Device::Cpu;
@@ -224,11 +202,11 @@ pub fn train_dlp(a: TrainDlpArgs) -> Result<()> {
             );
         }
         println!("resuming {} at epoch {} step {}", ckpt.display(), t.epoch, t.step);
-        trim_log(&a.out.join(LOG_FILE), t.step, t.step_in_epoch > 0)?;
+        crate::runlog::trim_log(&a.out.join(LOG_FILE), t.step, t.step_in_epoch > 0)?;
         (t, vm, m)
     } else {
         // No checkpoint: whatever log is there is a killed run's before its first checkpoint.
-        trim_log(&a.out.join(LOG_FILE), 0, true)?;
+        crate::runlog::trim_log(&a.out.join(LOG_FILE), 0, true)?;
         let mut cfg = a.base_config()?;
         a.override_config(&mut cfg);
         cfg.validate().map_err(anyhow::Error::msg)?;
@@ -994,7 +972,7 @@ pub fn dlp_eval(a: DlpEvalArgs) -> Result<()> {
 
 #[cfg(test)]
 mod tests {
-    use super::{MeanOffset, colour_centroid, colour_visible, config_differences, trim_log};
+    use super::{MeanOffset, colour_centroid, colour_visible, config_differences};
 
     /// A 5×5 CHW image: grey table (0.8) with one pixel of `rgb` at (row, col).
     fn image_with(row: usize, col: usize, rgb: [f32; 3]) -> Vec<u8> {
@@ -1051,31 +1029,5 @@ mod tests {
         b.batch = 8;
         let d = config_differences(&a, &b).expect("objects");
         assert_eq!(d, ["batch: 16 → 8", "fast_lr: 0.001 → 0.002"]);
-    }
-
-    #[test]
-    fn a_resumed_log_keeps_what_the_checkpoint_has_done() {
-        let tmp = tempfile::tempdir().expect("tempdir");
-        let log = tmp.path().join("log.jsonl");
-        let lines = [
-            r#"{"step": 100, "total": 1.0}"#,
-            r#"{"step": 200, "total": 0.9}"#,
-            r#"{"step": 200, "val_loss": 0.8}"#,
-            r#"{"step": 300, "total": 0.7}"#,
-        ];
-        let write = || std::fs::write(&log, lines.join("\n") + "\n").expect("write");
-        let read = || std::fs::read_to_string(&log).expect("read");
-        // Checkpoint at the end of an epoch (after its validation): the validation line stays.
-        write();
-        trim_log(&log, 200, false).expect("trim");
-        assert_eq!(read(), lines[..3].join("\n") + "\n");
-        // Checkpoint at step 200 inside the epoch: the validation line is a cut run's.
-        write();
-        trim_log(&log, 200, true).expect("trim");
-        assert_eq!(read(), lines[..2].join("\n") + "\n");
-        // A fresh start keeps nothing.
-        write();
-        trim_log(&log, 0, true).expect("trim");
-        assert_eq!(read(), "");
     }
 }

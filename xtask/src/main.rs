@@ -12,6 +12,7 @@ mod kitchen;
 mod pixels;
 mod policy;
 mod reproduce;
+mod runlog;
 mod viz;
 
 use clap::{Parser, Subcommand};

@@ -334,7 +334,7 @@ pub fn train(a: TrainArgs) -> Result<()> {
     // The log keeps only lines up to the checkpoint, so a resumed run's log matches an
     // uninterrupted one.
     let log_path = a.out.join("log.jsonl");
-    crate::dlp::trim_log(&log_path, trainer.step, false)?;
+    crate::runlog::trim_log(&log_path, trainer.step, false)?;
     let mut log = std::fs::OpenOptions::new().append(true).create(true).open(&log_path)?;
     println!(
         "training on {} windows of {} ({} parameters)",
