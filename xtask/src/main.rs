@@ -8,6 +8,7 @@ mod bench;
 mod collect;
 mod configs;
 mod dlp;
+mod heldout;
 mod kitchen;
 mod pixels;
 mod policy;
@@ -58,6 +59,8 @@ enum Cmd {
     Train(policy::TrainArgs),
     /// Evaluate a trained policy with MPC on fresh evaluation episodes.
     Eval(policy::EvalArgs),
+    /// A trained policy's loss on demonstrations (e.g. held-out ones), beside the training log's.
+    PolicyLoss(heldout::PolicyLossArgs),
     /// Train Deep Latent Particles on dataset images (resumes an interrupted run).
     TrainDlp(dlp::TrainDlpArgs),
     /// Add DLP particles (and the goal's) to an episode dataset.
@@ -93,6 +96,7 @@ fn main() -> anyhow::Result<()> {
         Cmd::Viz(a) => viz::viz(a),
         Cmd::Train(a) => policy::train(a),
         Cmd::Eval(a) => policy::eval(a),
+        Cmd::PolicyLoss(a) => heldout::policy_loss(a),
         Cmd::TrainDlp(a) => dlp::train_dlp(a),
         Cmd::Encode(a) => dlp::encode(a),
         Cmd::DlpViz(a) => dlp::dlp_viz(a),

@@ -298,6 +298,31 @@ pub fn train(a: TrainArgs) -> Result<()> {
         s.save(&a.out)?;
     }
     let mut trainer = if Trainer::saved(&a.out)? {
+        // The run must go on with the data it started on: other data has other normalisers
+        // (the network's input scale would change mid-run) or other fields.
+        if a.out.join(ec_diffusion::policy::POLICY_FILE).exists() {
+            let old = PolicySpec::load(&a.out)?;
+            let mut differ = Vec::new();
+            if old.fields != fields {
+                differ.push("fields");
+            }
+            if old.entity_norm != data.entity_norm {
+                differ.push("entity normaliser");
+            }
+            if old.action_norm != data.action_norm {
+                differ.push("action normaliser");
+            }
+            if !differ.is_empty() {
+                bail!(
+                    "{} holds a run trained on {}; {} gives another {}: resume it on the data \
+                     it was trained on, or use another --out",
+                    a.out.display(),
+                    old.dataset,
+                    a.data.display(),
+                    differ.join(" and ")
+                );
+            }
+        }
         let mut t = Trainer::load(&a.out, &varmap, &dev)?;
         if !t.cfg.resumable_as(&train_cfg, t.step) {
             bail!(
@@ -785,6 +810,37 @@ mod tests {
                 .collect()
         };
         assert_eq!(log(&a), log(&b), "a resumed run logs the same losses");
+        // Demonstrations of other seeds: held out, and no data to resume the run on.
+        let other = tmp.path().join("other");
+        rollout::collect_dataset(
+            &cfg,
+            PolicyKind::Expert,
+            3,
+            1000,
+            3,
+            &other,
+            Existing::Refuse,
+            None,
+            |_| {},
+        )
+        .expect("collect other");
+        let e = train(train_args(&other, &a, 6)).err().map(|e| e.to_string()).unwrap_or_default();
+        assert!(e.contains("trained on") && e.contains("normaliser"), "{e}");
+        let loss_args = |d: &std::path::Path, episodes| crate::heldout::PolicyLossArgs {
+            policy: a.clone(),
+            data: d.to_path_buf(),
+            episodes,
+            seed: 0,
+            batch: 4,
+            dlp: None,
+            json: true,
+        };
+        let seen = crate::heldout::policy_loss_of(&loss_args(&data, None)).expect("on its data");
+        assert_eq!((seen.in_training_data, seen.policy_step), (Some(3), Some(4)));
+        let held = crate::heldout::policy_loss_of(&loss_args(&other, Some(1..3))).expect("held");
+        assert_eq!((held.in_training_data, held.episodes.clone()), (Some(0), 1..3));
+        assert!(held.measures.windows > 0 && held.measures.windows < seen.measures.windows);
+        assert!(held.measures.loss.is_finite() && held.measures.sampled_a0_l1.is_finite());
         assert_eq!(log(&a).len(), 4);
         assert!(a.join("loss.png").exists() && a.join("policy.json").exists());
         let args = EvalArgs {

@@ -8,9 +8,11 @@
 use crate::diffusion::{Diffusion, DiffusionConfig};
 use crate::normalizer::LimitsNormalizer;
 use crate::train::{TRAINER_TENSORS, TrainConfig};
-use crate::windows::WindowFields;
+use crate::windows::{WindowFields, Windows};
 use candle_core::{DType, Device, Result, Tensor};
 use candle_nn::VarBuilder;
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 use std::collections::HashMap;
 use std::path::Path;
@@ -185,6 +187,76 @@ impl Policy {
         self.spec.action_norm.unnormalize(&mut a);
         Ok(a)
     }
+
+    /// How well the policy's weights fit `data`, windows normalised with the policy's own
+    /// normalisers (e.g. [`Windows::load_with`] given them, on episodes it was not trained on):
+    /// the mean over every window of the training loss and its first-action L1 (each window at
+    /// one random diffusion step), and of the first action of a plan sampled as `act` samples
+    /// it, against the demonstration's (L1 in normalised units). Deterministic for a `seed`.
+    pub fn measure(&self, data: &Windows, batch: usize, seed: u64) -> Result<Measures> {
+        let (h, d) = (self.spec.diffusion.horizon, self.spec.diffusion.transition_dim());
+        if data.horizon != h || data.transition_dim() != d || data.is_empty() || batch == 0 {
+            candle_core::bail!(
+                "measure: {} windows of horizon {} and width {} (batch {batch}); the policy models horizon {h} and width {d}",
+                data.len(),
+                data.horizon,
+                data.transition_dim()
+            );
+        }
+        let mut rng = ChaCha8Rng::seed_from_u64(seed);
+        let one = Tensor::zeros((1, h, d), DType::F32, &self.dev)?;
+        let (mut loss, mut a0, mut sampled) = (0f64, 0f64, 0f64);
+        let mut buf = Vec::new();
+        for (k, start) in (0..data.len()).step_by(batch).enumerate() {
+            let n = batch.min(data.len() - start);
+            let mut x0 = Vec::with_capacity(n * h * d);
+            for i in start..start + n {
+                data.window(i, &mut buf);
+                x0.extend_from_slice(&buf);
+            }
+            let x0 = Tensor::from_vec(x0, (n, h, d), &self.dev)?;
+            // Drawn window by window, so the loss does not depend on the batch size.
+            let mut t = Vec::with_capacity(n);
+            let mut noise = Vec::with_capacity(n);
+            for _ in 0..n {
+                t.extend(self.diffusion.random_steps(1, &mut rng));
+                noise.push(Diffusion::noise_like(&one, &mut rng)?);
+            }
+            let noise = Tensor::cat(&noise, 0)?;
+            let l = self.diffusion.loss(&self.net, &x0, &t, &noise)?;
+            loss += l.loss.to_scalar::<f32>()? as f64 * n as f64;
+            a0 += l.a0_loss.to_scalar::<f32>()? as f64 * n as f64;
+            let (state, goal) = self.diffusion.conditions(&x0)?;
+            let plan_seed = seed ^ (k as u64 + 1).wrapping_mul(0x9e37_79b9_7f4a_7c15);
+            let plan = match self.spec.sampler {
+                Sampler::Ddpm => self.diffusion.sample_ddpm(&self.net, &state, &goal, plan_seed)?,
+                Sampler::Ddim(s) => {
+                    self.diffusion.sample_ddim(&self.net, &state, &goal, s, plan_seed)?
+                }
+            };
+            let err = (self.diffusion.first_action(&plan)? - self.diffusion.first_action(&x0)?)?;
+            sampled += err.abs()?.mean_all()?.to_scalar::<f32>()? as f64 * n as f64;
+        }
+        let m = data.len() as f64;
+        Ok(Measures {
+            windows: data.len(),
+            loss: loss / m,
+            a0_loss: a0 / m,
+            sampled_a0_l1: sampled / m,
+        })
+    }
+}
+
+/// What [`Policy::measure`] measures, means over windows.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct Measures {
+    pub windows: usize,
+    /// The training loss (weighted L1 of x̂0 over every entry, at a random diffusion step).
+    pub loss: f64,
+    /// Its first-action part (plain L1 of the first action's x̂0).
+    pub a0_loss: f64,
+    /// L1 of a sampled plan's first action against the demonstration's.
+    pub sampled_a0_l1: f64,
 }
 
 #[cfg(test)]
@@ -231,6 +303,17 @@ mod tests {
         assert!(a.iter().all(|v| (0.0..=7.0).contains(v)), "{a:?}");
         assert_eq!(a, p.act(&states, &goals, 7).expect("act"));
         assert!(p.act(&states[..5], &goals[..5], 7).is_err());
+        // Measured on windows: the same seed gives the same numbers, and the loss does not
+        // depend on the batch the windows are grouped in.
+        let m = p.measure(&data, 4, 3).expect("measure");
+        assert_eq!(m.windows, data.len());
+        assert_eq!(m, p.measure(&data, 4, 3).expect("again"));
+        let m2 = p.measure(&data, 3, 3).expect("batch 3");
+        assert!((m.loss - m2.loss).abs() < 1e-6 && (m.a0_loss - m2.a0_loss).abs() < 1e-6);
+        assert_ne!(m.loss, p.measure(&data, 4, 4).expect("seed 4").loss);
+        assert!(m.loss > 0.0 && m.a0_loss > 0.0 && m.sampled_a0_l1 > 0.0, "{m:?}");
+        let other = Windows::load(&ds, &WindowFields::ground_truth(), 4).expect("horizon 4");
+        assert!(p.measure(&other, 4, 3).is_err(), "another horizon");
         // A damaged policy.json is refused with its name.
         std::fs::write(dir.join(POLICY_FILE), b"{}").expect("write");
         let e = Policy::load(&dir, &Device::Cpu).err().map(|e| e.to_string()).unwrap_or_default();

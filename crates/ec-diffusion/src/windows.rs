@@ -66,6 +66,17 @@ pub enum WindowError {
     Invalid(String),
 }
 
+/// Options of [`Windows::load_with`]; the default is [`Windows::load`].
+#[derive(Debug, Clone, Default)]
+pub struct WindowOptions {
+    /// See [`Windows::load_with_idle_tail`].
+    pub idle_tail: Option<usize>,
+    /// Only these episodes of the dataset (`None`: all of them).
+    pub episodes: Option<std::ops::Range<usize>>,
+    /// Normalise with these (entity, action) normalisers instead of fitting them on the data.
+    pub norms: Option<(LimitsNormalizer, LimitsNormalizer)>,
+}
+
 /// All windows of a dataset, normalised, in memory (entity datasets are small: 2000 episodes
 /// × 100 steps × 48 × 10 floats is 384 MB at most, ground-truth states far less).
 pub struct Windows {
@@ -101,6 +112,18 @@ impl Windows {
         horizon: usize,
         idle_tail: Option<usize>,
     ) -> Result<Self, WindowError> {
+        Self::load_with(ds, fields, horizon, &WindowOptions { idle_tail, ..Default::default() })
+    }
+
+    /// [`Windows::load`] with [`WindowOptions`]: the idle tail, a range of episodes, and the
+    /// normalisers of a trained policy instead of fitted ones (to measure it on other data).
+    pub fn load_with(
+        ds: &Dataset,
+        fields: &WindowFields,
+        horizon: usize,
+        opts: &WindowOptions,
+    ) -> Result<Self, WindowError> {
+        let idle_tail = opts.idle_tail;
         if horizon < 2 {
             return Err(WindowError::Invalid(format!("horizon must be ≥ 2, got {horizon}")));
         }
@@ -139,8 +162,18 @@ impl Windows {
             t.validate().map_err(WindowError::Invalid)?;
         }
         let action_dim = act.shape[0];
-        let mut raw = Vec::with_capacity(ds.num_episodes());
-        for ep in 0..ds.num_episodes() {
+        let episodes = opts.episodes.clone().unwrap_or(0..ds.num_episodes());
+        if episodes.start >= episodes.end || episodes.end > ds.num_episodes() {
+            return Err(WindowError::Invalid(format!(
+                "{}: episodes {}..{} are not a non-empty range of its {} episodes",
+                ds.dir().display(),
+                episodes.start,
+                episodes.end,
+                ds.num_episodes()
+            )));
+        }
+        let mut raw = Vec::with_capacity(episodes.len());
+        for ep in episodes {
             let len = ds.episode_len(ep);
             if len < 2 {
                 continue; // no window starts in an episode of one step
@@ -164,14 +197,32 @@ impl Windows {
                 ds.dir().display()
             )));
         }
-        let mut pooled: Vec<f32> = Vec::new();
-        for (x, g, _) in &raw {
-            pooled.extend_from_slice(x);
-            pooled.extend_from_slice(g);
-        }
-        let entity_norm = LimitsNormalizer::fit_per_attribute(&pooled, features)?;
-        let acts: Vec<f32> = raw.iter().flat_map(|(_, _, a)| a.iter().copied()).collect();
-        let action_norm = LimitsNormalizer::fit_safe(&acts, action_dim)?;
+        let (entity_norm, action_norm) = match &opts.norms {
+            Some((e, a)) => {
+                if e.dim() != features || a.dim() != action_dim {
+                    return Err(WindowError::Invalid(format!(
+                        "{}: the given normalisers are for {} features per entity and {} action \
+                         values, the fields have {features} and {action_dim}",
+                        ds.dir().display(),
+                        e.dim(),
+                        a.dim()
+                    )));
+                }
+                (e.clone(), a.clone())
+            }
+            None => {
+                let mut pooled: Vec<f32> = Vec::new();
+                for (x, g, _) in &raw {
+                    pooled.extend_from_slice(x);
+                    pooled.extend_from_slice(g);
+                }
+                let acts: Vec<f32> = raw.iter().flat_map(|(_, _, a)| a.iter().copied()).collect();
+                (
+                    LimitsNormalizer::fit_per_attribute(&pooled, features)?,
+                    LimitsNormalizer::fit_safe(&acts, action_dim)?,
+                )
+            }
+        };
         let mut episodes = Vec::with_capacity(raw.len());
         let mut index = Vec::new();
         for (k, (mut x, mut g, mut a)) in raw.into_iter().enumerate() {
@@ -357,6 +408,44 @@ mod tests {
         // A tail longer than the episode keeps every start; zero keeps just the active ones.
         assert_eq!(Windows::load_with_idle_tail(&ds, &f, 5, Some(50)).expect("w").len(), 18);
         assert_eq!(Windows::load_with_idle_tail(&ds, &f, 5, Some(0)).expect("w").len(), 6);
+    }
+
+    #[test]
+    fn an_episode_range_with_given_normalisers_measures_other_data_on_a_policy_scale() {
+        let tmp = tempfile::tempdir().expect("tmp");
+        let ds = dataset(tmp.path(), &[7, 3, 9], &[true, true, true]);
+        let f = WindowFields::ground_truth();
+        let all = Windows::load(&ds, &f, 5).expect("all");
+        // The first two episodes, normalised as the three were.
+        let opts = WindowOptions {
+            episodes: Some(0..2),
+            norms: Some((all.entity_norm.clone(), all.action_norm.clone())),
+            ..Default::default()
+        };
+        let part = Windows::load_with(&ds, &f, 5, &opts).expect("part");
+        assert_eq!(part.len(), 6 + 2);
+        assert_eq!(part.entity_norm, all.entity_norm);
+        let (mut a, mut b) = (Vec::new(), Vec::new());
+        for i in 0..part.len() {
+            part.window(i, &mut a);
+            all.window(i, &mut b);
+            assert_eq!(a, b, "window {i}");
+        }
+        // Fitted on those two alone, the action scale differs (episode 2 reaches a = 8).
+        let fitted = WindowOptions { episodes: Some(0..2), ..Default::default() };
+        let own = Windows::load_with(&ds, &f, 5, &fitted).expect("own");
+        assert_ne!(own.action_norm, all.action_norm);
+        // Empty or out-of-range episode ranges and normalisers of another shape are refused.
+        for r in [2..2, 1..4] {
+            let o = WindowOptions { episodes: Some(r.clone()), ..Default::default() };
+            let e = Windows::load_with(&ds, &f, 5, &o).err().map(|e| e.to_string());
+            assert!(e.unwrap_or_default().contains("of its 3 episodes"), "{r:?}");
+        }
+        let wide = LimitsNormalizer { mins: vec![0.0; 2], maxs: vec![1.0; 2] };
+        let o =
+            WindowOptions { norms: Some((wide, all.action_norm.clone())), ..Default::default() };
+        let e = Windows::load_with(&ds, &f, 5, &o).err().map(|e| e.to_string());
+        assert!(e.unwrap_or_default().contains("2 features per entity"));
     }
 
     #[test]
