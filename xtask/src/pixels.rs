@@ -10,9 +10,6 @@ use anyhow::{Context, Result, bail};
 use candle_core::{Device, Tensor};
 use ec_data::dataset::Dataset;
 use ec_data::scene::Scene;
-use ec_diffusion::Diffusion;
-use ec_diffusion::policy::PolicySpec;
-use ec_diffusion::train::TRAINER_TENSORS;
 use ec_diffusion::windows::WindowFields;
 use ec_dlp::Dlp;
 use ec_dlp::train::{MODEL_META, MODEL_TENSORS, load_model};
@@ -304,55 +301,6 @@ impl PixelObserver {
             .iter()
             .map(|&x| (x.clamp(0.0, 1.0) * 255.0).round() as u8)
             .collect())
-    }
-}
-
-/// The policy's full plan (not only its first action), to show what it imagines. Loads the
-/// same EMA weights as `ec_diffusion::policy::Policy` (which exposes first actions only).
-pub struct Planner {
-    spec: PolicySpec,
-    net: ec_transformer::Denoiser,
-    diffusion: Diffusion,
-    dev: Device,
-}
-
-impl Planner {
-    pub fn load(dir: &Path, spec: &PolicySpec) -> Result<Self> {
-        let dev = Device::Cpu;
-        let tp = dir.join(TRAINER_TENSORS);
-        let (ema, _) = ec_diffusion::policy::load_ema(dir, &dev)?;
-        let vb = candle_nn::VarBuilder::from_tensors(ema, candle_core::DType::F32, &dev);
-        let net = ec_transformer::Denoiser::new(&spec.net, vb)
-            .with_context(|| format!("{}: EMA weights", tp.display()))?;
-        let diffusion = Diffusion::new(spec.diffusion.clone(), &dev)?;
-        Ok(Self { spec: spec.clone(), net, diffusion, dev })
-    }
-
-    /// Samples plans exactly as `Policy::act` does for the same inputs and seed; returns the
-    /// raw first actions `[B, A]` and the raw entity rows of every plan `[B, H, E]`.
-    pub fn plan(&self, states: &[f32], goals: &[f32], seed: u64) -> Result<(Vec<f32>, Vec<f32>)> {
-        let fields = &self.spec.fields;
-        let (mut s, mut g) = (fields.select(states.to_vec()), fields.select(goals.to_vec()));
-        let e = self.spec.diffusion.entity_dim;
-        let b = s.len() / e;
-        self.spec.entity_norm.normalize(&mut s);
-        self.spec.entity_norm.normalize(&mut g);
-        let s = Tensor::from_vec(s, (b, e), &self.dev)?;
-        let g = Tensor::from_vec(g, (b, e), &self.dev)?;
-        let plan = match self.spec.sampler {
-            ec_diffusion::policy::Sampler::Ddpm => {
-                self.diffusion.sample_ddpm(&self.net, &s, &g, seed)?
-            }
-            ec_diffusion::policy::Sampler::Ddim(k) => {
-                self.diffusion.sample_ddim(&self.net, &s, &g, k, seed)?
-            }
-        };
-        let mut a = self.diffusion.first_action(&plan)?.flatten_all()?.to_vec1::<f32>()?;
-        self.spec.action_norm.unnormalize(&mut a);
-        let ad = self.spec.diffusion.action_dim;
-        let mut ent = plan.narrow(2, ad, e)?.contiguous()?.flatten_all()?.to_vec1::<f32>()?;
-        self.spec.entity_norm.unnormalize(&mut ent);
-        Ok((a, ent))
     }
 }
 

@@ -549,10 +549,6 @@ pub fn eval_policy(a: &EvalArgs) -> Result<EvalReport> {
         }
         _ => None,
     };
-    let planner = match &pixels {
-        Some(_) => Some(crate::pixels::Planner::load(&a.policy, &policy.spec)?),
-        None => None,
-    };
     let pb = ProgressBar::new(a.episodes as u64);
     pb.set_style(
         ProgressStyle::with_template("eval [{bar:30}] {pos}/{len} episodes ETA {eta} {msg}")
@@ -609,23 +605,15 @@ pub fn eval_policy(a: &EvalArgs) -> Result<EvalReport> {
                 }
             };
             let seed = plan_seed(chunk[0], t);
-            let actions = match (&planner, &pixels) {
-                (Some(pl), Some(p)) if ci == 0 && t == 0 => {
-                    let (act, plan) = pl.plan(&states, &goals, seed)?;
+            let actions = match &pixels {
+                Some(p) if ci == 0 && t == 0 => {
+                    let (act, plan) = policy.plan(&states, &goals, seed)?;
                     let e = policy.spec.diffusion.entity_dim; // after any top-K selection
                     let m = policy.spec.fields.topk.map_or(p.src.particles[1], |t| t.keep);
                     let bpv = px.len() / chunk.len(); // bytes of one env's views
                     let bg = p.backgrounds(&px[..bpv])?;
                     let dec = p.decode_states(&plan[..h * e], m, &bg)?;
                     imagined = Some((dec, goal_px[..bpv].to_vec()));
-                    // The strip must show the plan whose first action is executed.
-                    let reference = policy.act(&states, &goals, seed)?;
-                    if reference != act {
-                        bail!(
-                            "pixels::Planner sampled other actions than Policy::act for the same \
-                             inputs and seed: the imagination strip would not show the executed plan"
-                        );
-                    }
                     act
                 }
                 _ => policy.act(&states, &goals, seed)?,

@@ -163,6 +163,23 @@ impl Policy {
     /// Actions for a batch of environments: `states` and `goals` are raw entities
     /// `[B, P·F]` (`P·F` = [`Policy::input_dim`]); returns raw actions `[B, A]`.
     pub fn act(&self, states: &[f32], goals: &[f32], seed: u64) -> Result<Vec<f32>> {
+        let plan = self.sample_raw(states, goals, seed)?;
+        self.raw_first_actions(&plan)
+    }
+
+    /// [`Policy::act`] with the whole plan it executes the first action of: the raw actions
+    /// `[B, A]` and the raw entity rows of every plan `[B, H, E]` (after any top-K selection),
+    /// to show what the policy imagines.
+    pub fn plan(&self, states: &[f32], goals: &[f32], seed: u64) -> Result<(Vec<f32>, Vec<f32>)> {
+        let plan = self.sample_raw(states, goals, seed)?;
+        let (ad, e) = (self.spec.diffusion.action_dim, self.spec.diffusion.entity_dim);
+        let mut ent = plan.narrow(2, ad, e)?.contiguous()?.flatten_all()?.to_vec1::<f32>()?;
+        self.spec.entity_norm.unnormalize(&mut ent);
+        Ok((self.raw_first_actions(&plan)?, ent))
+    }
+
+    /// Normalised plans `[B, H, A + E]` for raw states and goals.
+    fn sample_raw(&self, states: &[f32], goals: &[f32], seed: u64) -> Result<Tensor> {
         let e = self.input_dim();
         if states.len() != goals.len() || states.is_empty() || !states.len().is_multiple_of(e) {
             candle_core::bail!(
@@ -179,11 +196,19 @@ impl Policy {
         self.spec.entity_norm.normalize(&mut g);
         let s = Tensor::from_vec(s, (b, e), &self.dev)?;
         let g = Tensor::from_vec(g, (b, e), &self.dev)?;
-        let plan = match self.spec.sampler {
-            Sampler::Ddpm => self.diffusion.sample_ddpm(&self.net, &s, &g, seed)?,
-            Sampler::Ddim(k) => self.diffusion.sample_ddim(&self.net, &s, &g, k, seed)?,
-        };
-        let mut a = self.diffusion.first_action(&plan)?.flatten_all()?.to_vec1::<f32>()?;
+        self.sample(&s, &g, seed)
+    }
+
+    /// Plans for normalised states and goals `[B, E]`, with the policy's sampler.
+    fn sample(&self, s: &Tensor, g: &Tensor, seed: u64) -> Result<Tensor> {
+        match self.spec.sampler {
+            Sampler::Ddpm => self.diffusion.sample_ddpm(&self.net, s, g, seed),
+            Sampler::Ddim(k) => self.diffusion.sample_ddim(&self.net, s, g, k, seed),
+        }
+    }
+
+    fn raw_first_actions(&self, plan: &Tensor) -> Result<Vec<f32>> {
+        let mut a = self.diffusion.first_action(plan)?.flatten_all()?.to_vec1::<f32>()?;
         self.spec.action_norm.unnormalize(&mut a);
         Ok(a)
     }
@@ -228,12 +253,7 @@ impl Policy {
             a0 += l.a0_loss.to_scalar::<f32>()? as f64 * n as f64;
             let (state, goal) = self.diffusion.conditions(&x0)?;
             let plan_seed = seed ^ (k as u64 + 1).wrapping_mul(0x9e37_79b9_7f4a_7c15);
-            let plan = match self.spec.sampler {
-                Sampler::Ddpm => self.diffusion.sample_ddpm(&self.net, &state, &goal, plan_seed)?,
-                Sampler::Ddim(s) => {
-                    self.diffusion.sample_ddim(&self.net, &state, &goal, s, plan_seed)?
-                }
-            };
+            let plan = self.sample(&state, &goal, plan_seed)?;
             let err = (self.diffusion.first_action(&plan)? - self.diffusion.first_action(&x0)?)?;
             sampled += err.abs()?.mean_all()?.to_scalar::<f32>()? as f64 * n as f64;
         }
@@ -302,6 +322,8 @@ mod tests {
         // Unnormalised actions stay inside the training range [0, 7].
         assert!(a.iter().all(|v| (0.0..=7.0).contains(v)), "{a:?}");
         assert_eq!(a, p.act(&states, &goals, 7).expect("act"));
+        let (pa, ent) = p.plan(&states, &goals, 7).expect("plan");
+        assert_eq!((pa, ent.len()), (a.clone(), 3 * 5 * 2), "the plan of the executed action");
         assert!(p.act(&states[..5], &goals[..5], 7).is_err());
         // Measured on windows: the same seed gives the same numbers, and the loss does not
         // depend on the batch the windows are grouped in.
