@@ -67,6 +67,9 @@ pub struct PolicyLoss {
 }
 
 pub fn policy_loss_of(a: &PolicyLossArgs) -> Result<PolicyLoss> {
+    if a.batch == 0 {
+        bail!("--batch must be at least 1");
+    }
     let dev = Device::Cpu;
     let policy = Policy::load(&a.policy, &dev)?;
     let spec = &policy.spec;
@@ -95,9 +98,6 @@ pub fn policy_loss_of(a: &PolicyLossArgs) -> Result<PolicyLoss> {
     };
     let data = Windows::load_with(&ds, &spec.fields, spec.diffusion.horizon, &opts)
         .with_context(|| format!("windows of {}", a.data.display()))?;
-    if a.batch == 0 {
-        bail!("--batch must be at least 1");
-    }
     let in_training_data = Dataset::open_unverified(&spec.dataset).ok().map(|train| {
         let seeds: HashSet<u64> = train.meta().episodes.iter().map(|e| e.seed).collect();
         episodes.clone().filter(|&e| seeds.contains(&ds.meta().episodes[e].seed)).count()
