@@ -83,6 +83,11 @@ pub struct TrainDlpArgs {
     /// see ARCHITECTURE, DLP.
     #[arg(long)]
     pub centroid_paste: bool,
+    /// Make each decoded glimpse's alpha symmetric under row and column flips, so that the
+    /// centre of what a particle masks is its position (not in the original): see
+    /// ARCHITECTURE, DLP.
+    #[arg(long)]
+    pub symmetric_alpha: bool,
     /// Weight of the alpha area (every decoded glimpse's alpha times its transparency, summed;
     /// not in the original, 0 in both presets): see ARCHITECTURE, DLP.
     #[arg(long)]
@@ -135,6 +140,7 @@ impl TrainDlpArgs {
         cfg.centre_weight = self.centre_weight.unwrap_or(cfg.centre_weight);
         cfg.pull_weight = self.pull_weight.unwrap_or(cfg.pull_weight);
         cfg.centroid_paste |= self.centroid_paste;
+        cfg.symmetric_alpha |= self.symmetric_alpha;
         cfg.area_weight = self.area_weight.unwrap_or(cfg.area_weight);
     }
 }

@@ -924,6 +924,7 @@ mod tests {
             centre_weight: None,
             pull_weight: None,
             centroid_paste: false,
+            symmetric_alpha: false,
             area_weight: None,
             out: dlp_dir.clone(),
             seed: 0,

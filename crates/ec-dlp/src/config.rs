@@ -74,6 +74,14 @@ pub struct Config {
     /// sit 1–2 px beside the cubes they draw (ARCHITECTURE, DLP).
     #[serde(default)]
     pub centroid_paste: bool,
+    /// Make every decoded glimpse's alpha symmetric under row and column flips (the mean of
+    /// the four flips; not in the original, false there), so that the centre of what a
+    /// particle masks is its position by construction. In the original the decoder may draw
+    /// its alpha anywhere inside the glimpse, and at 64 px the positions sit 1–2 px below
+    /// and beside the cubes they draw, by about the same amount for every colour
+    /// (ARCHITECTURE, DLP). The colours stay free (a cube's top and front faces differ).
+    #[serde(default)]
+    pub symmetric_alpha: bool,
     /// Weight of the alpha area (not in the original, 0 there): the sum of every decoded
     /// glimpse's alpha times its transparency ([`crate::loss::alpha_area`]), outside the
     /// warm-up. Alpha that paints the table's own colour costs nothing in the
@@ -159,6 +167,7 @@ impl Config {
             centre_weight: 0.0,
             pull_weight: 0.0,
             centroid_paste: false,
+            symmetric_alpha: false,
             area_weight: 0.0,
             lr: 2e-4,
             adam_eps: 1e-4,
@@ -455,6 +464,7 @@ mod tests {
             centre_weight: 0.0,
             pull_weight: 0.0,
             centroid_paste: false,
+            symmetric_alpha: false,
             area_weight: 0.0,
             ..Config::cpu()
         };
@@ -463,6 +473,7 @@ mod tests {
         o.remove("centre_weight");
         o.remove("pull_weight");
         o.remove("centroid_paste");
+        o.remove("symmetric_alpha");
         o.remove("area_weight");
         o.remove("warmup_steps");
         o.remove("noisy_steps");

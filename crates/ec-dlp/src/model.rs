@@ -505,7 +505,10 @@ impl Dlp {
     ) -> Result<(Tensor, Tensor, Tensor)> {
         let (b, m, n) = z_f.dims3()?;
         let s = self.cfg.glimpse_size;
-        let dec = self.dec.forward(&z_f.reshape((b * m, n))?)?.reshape((b, m, 4, s, s))?;
+        let mut dec = self.dec.forward(&z_f.reshape((b * m, n))?)?.reshape((b, m, 4, s, s))?;
+        if self.cfg.symmetric_alpha {
+            dec = symmetric_alpha(&dec)?;
+        }
         let placed = self.place(&dec, z, z_scale)?; // [B, M, 4, H, W]
         // Values stay in [0, 1] (bilinear of sigmoids with zero padding): the original's
         // clamp(0, 1) is the identity here.
@@ -658,6 +661,18 @@ pub fn centroid_on(dec: &Tensor, z: &Tensor, size: &Tensor) -> Result<Tensor> {
     z - (c * size)?
 }
 
+/// RGBA glimpses whose alpha is the mean of its four flips (rows, columns, both), so that it
+/// is symmetric about the glimpse centre and so is its centroid; the colours are kept.
+/// [`Config::symmetric_alpha`].
+///
+/// # Shapes
+/// `dec` `[B, M, 4, S, S]` → `[B, M, 4, S, S]`
+pub fn symmetric_alpha(dec: &Tensor) -> Result<Tensor> {
+    let a = dec.narrow(2, 0, 1)?.contiguous()?; // index_select (flip) needs it
+    let sum = (((&a + a.flip(&[3])?)? + a.flip(&[4])?)? + a.flip(&[3, 4])?)?;
+    Tensor::cat(&[(sum * 0.25)?, dec.narrow(2, 1, 3)?], 2)
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -748,6 +763,33 @@ mod tests {
         let after = model.contributions(&o)?.flatten_all()?.to_vec1::<f32>()?;
         assert_eq!(after[3], 0.0);
         assert_eq!(after[4], d2[4]);
+        Ok(())
+    }
+
+    #[test]
+    fn symmetric_alpha_centres_what_a_particle_masks_and_keeps_its_colours() -> Result<()> {
+        let dev = Device::Cpu;
+        let x = Tensor::rand(0f32, 1.0, (2, 3, 64, 64), &dev)?;
+        let run = |symmetric: bool| -> Result<Output> {
+            let cfg = Config { symmetric_alpha: symmetric, ..tiny() };
+            let vm = VarMap::new();
+            let model = Dlp::new(&cfg, seeded_var_builder(&vm, 0, DType::F32, &dev))?;
+            model.forward(&x, Phase::NORMAL, None)
+        };
+        let (plain, sym) = (run(false)?, run(true)?);
+        let centroid = |o: &Output| -> Result<Vec<f32>> {
+            crate::loss::alpha_centroid(&o.dec_alpha)?.flatten_all()?.to_vec1::<f32>()
+        };
+        let (cp, cs) = (centroid(&plain)?, centroid(&sym)?);
+        assert!(cs.iter().all(|v| v.abs() < 1e-5), "symmetric centroids {cs:?}");
+        assert!(cp.iter().any(|v| v.abs() > 1e-4), "the plain decoder is already centred");
+        let a = &sym.dec_alpha.contiguous()?;
+        for dims in [&[3][..], &[4], &[3, 4]] {
+            let d = (a - a.flip(dims)?)?.abs()?.max_all()?.to_scalar::<f32>()?;
+            assert!(d < 1e-6, "flip {dims:?}: {d}");
+        }
+        let rgb = (&plain.dec_rgb - &sym.dec_rgb)?.abs()?.max_all()?.to_scalar::<f32>()?;
+        assert_eq!(rgb, 0.0);
         Ok(())
     }
 
