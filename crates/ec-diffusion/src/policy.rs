@@ -183,7 +183,7 @@ impl Policy {
         let e = self.input_dim();
         if states.len() != goals.len() || states.is_empty() || !states.len().is_multiple_of(e) {
             candle_core::bail!(
-                "policy.act: states ({}) and goals ({}) must be whole rows of {e} entity values",
+                "policy act/plan: states ({}) and goals ({}) must be whole rows of {e} entity values",
                 states.len(),
                 goals.len()
             );
