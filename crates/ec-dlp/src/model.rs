@@ -663,14 +663,16 @@ pub fn centroid_on(dec: &Tensor, z: &Tensor, size: &Tensor) -> Result<Tensor> {
 
 /// RGBA glimpses whose alpha is the mean of its four flips (rows, columns, both), so that it
 /// is symmetric about the glimpse centre and so is its centroid; the colours are kept.
-/// [`Config::symmetric_alpha`].
+/// [`Config::symmetric_alpha`]. Averaged one axis at a time (the same mean, two flips
+/// instead of three), which makes both symmetries exact in floating point.
 ///
 /// # Shapes
 /// `dec` `[B, M, 4, S, S]` → `[B, M, 4, S, S]`
 pub fn symmetric_alpha(dec: &Tensor) -> Result<Tensor> {
     let a = dec.narrow(2, 0, 1)?.contiguous()?; // index_select (flip) needs it
-    let sum = (((&a + a.flip(&[3])?)? + a.flip(&[4])?)? + a.flip(&[3, 4])?)?;
-    Tensor::cat(&[(sum * 0.25)?, dec.narrow(2, 1, 3)?], 2)
+    let rows = ((&a + a.flip(&[3])?)? * 0.5)?;
+    let both = ((&rows + rows.flip(&[4])?)? * 0.5)?;
+    Tensor::cat(&[both, dec.narrow(2, 1, 3)?], 2)
 }
 
 #[cfg(test)]
