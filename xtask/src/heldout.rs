@@ -6,7 +6,7 @@ use anyhow::{Context, Result, bail};
 use candle_core::Device;
 use clap::Args;
 use ec_data::dataset::Dataset;
-use ec_diffusion::policy::{Measures, Policy};
+use ec_diffusion::policy::{Measures, Policy, Sampler};
 use ec_diffusion::windows::{WindowOptions, Windows};
 use serde::Serialize;
 use std::collections::HashSet;
@@ -31,6 +31,10 @@ pub struct PolicyLossArgs {
     /// Windows per forward pass.
     #[arg(long, default_value_t = 64)]
     pub batch: usize,
+    /// Sample the plans with DDIM over this many steps instead of the policy's sampler (as
+    /// `eval --ddim` does).
+    #[arg(long)]
+    pub ddim: Option<usize>,
     /// DLP model directory of a pixel policy, if it moved since training.
     #[arg(long)]
     pub dlp: Option<PathBuf>,
@@ -62,6 +66,8 @@ pub struct PolicyLoss {
     /// The policy's training dataset, as recorded in its `policy.json`.
     pub training_data: String,
     pub seed: u64,
+    /// The sampler of the sampled plans.
+    pub sampler: Sampler,
     #[serde(flatten)]
     pub measures: Measures,
 }
@@ -71,7 +77,10 @@ pub fn policy_loss_of(a: &PolicyLossArgs) -> Result<PolicyLoss> {
         bail!("--batch must be at least 1");
     }
     let dev = Device::Cpu;
-    let policy = Policy::load(&a.policy, &dev)?;
+    let mut policy = Policy::load(&a.policy, &dev)?;
+    if let Some(k) = a.ddim {
+        policy.spec.sampler = Sampler::Ddim(k);
+    }
     let spec = &policy.spec;
     let ds = Dataset::open_unverified(&a.data)
         .with_context(|| format!("opening {}", a.data.display()))?;
@@ -111,6 +120,7 @@ pub fn policy_loss_of(a: &PolicyLossArgs) -> Result<PolicyLoss> {
         in_training_data,
         training_data: spec.dataset.clone(),
         seed: a.seed,
+        sampler: spec.sampler,
         measures,
     })
 }
@@ -134,8 +144,12 @@ pub fn policy_loss(a: PolicyLossArgs) -> Result<()> {
     );
     println!("first-action loss    {:.5}   its first action's L1", m.a0_loss);
     println!(
-        "sampled first action {:.5}   L1 of the first action of a plan sampled as the MPC samples it, against the demonstration's (normalised units)",
-        m.sampled_a0_l1
+        "sampled first action {:.5}   L1 of the first action of a plan sampled as the MPC samples it ({}), against the demonstration's (normalised units)",
+        m.sampled_a0_l1,
+        match r.sampler {
+            Sampler::Ddpm => "DDPM".to_string(),
+            Sampler::Ddim(k) => format!("DDIM, {k} steps"),
+        }
     );
     match r.in_training_data {
         Some(k) => println!(

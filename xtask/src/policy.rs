@@ -820,6 +820,7 @@ mod tests {
             episodes,
             seed: 0,
             batch: 4,
+            ddim: None,
             dlp: None,
             json: true,
         };
@@ -829,6 +830,12 @@ mod tests {
         assert_eq!((held.in_training_data, held.episodes.clone()), (Some(0), 1..3));
         assert!(held.measures.windows > 0 && held.measures.windows < seen.measures.windows);
         assert!(held.measures.loss.is_finite() && held.measures.sampled_a0_l1.is_finite());
+        let ddim_args =
+            crate::heldout::PolicyLossArgs { ddim: Some(2), ..loss_args(&other, Some(1..3)) };
+        let ddim = crate::heldout::policy_loss_of(&ddim_args).expect("held, DDIM");
+        assert_eq!((held.sampler, ddim.sampler), (Sampler::Ddpm, Sampler::Ddim(2)));
+        assert_eq!(ddim.measures.loss, held.measures.loss, "the sampler moves only the plans");
+        assert_ne!(ddim.measures.sampled_a0_l1, held.measures.sampled_a0_l1);
         assert_eq!(log(&a).len(), 4);
         assert!(a.join("loss.png").exists() && a.join("policy.json").exists());
         let args = EvalArgs {

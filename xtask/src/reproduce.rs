@@ -175,10 +175,12 @@ fn sizes(p: Preset) -> Sizes {
         },
         // The settings measured to work on this 2-core machine (docs/ARCHITECTURE.md, "From
         // pixels"): the DLP of `runs/dlp-app3` (random images of 3–6 cubes, 6 epochs with a
-        // 500 + 1,500-step schedule), 500 / 2,000 demonstrations, and a cpu-net policy on each
+        // 500 + 1,500-step schedule), 2,000 demonstrations, and a cpu-net policy on each
         // view's first 12 / 16 particles with micro-batch 16, lr 6e-4 and idle tail 3, twice the
         // windows per step from step 6,000, 28,000 steps (on 1-cube ground truth: 0.979 / 0.958;
         // at 20,000 steps only 0.906 / 0.875, and from pixels 0.82–0.84 with growth from 12,000).
+        // 1 cube from pixels on 500 demonstrations gave 0.865 / 0.823 at 26,000 steps, on 2,000
+        // 0.927 / 0.833 ("Thirteenth session"), so both counts get 2,000.
         Preset::Quick => Sizes {
             tasks: vec![Task::PushCube],
             objects: vec![1, 2],
@@ -193,7 +195,7 @@ fn sizes(p: Preset) -> Sizes {
             dlp_epochs: 6,
             dlp_batch: None,
             dlp_schedule: Some((500, 1500)),
-            demos: PerCount(&[500, 2000]),
+            demos: PerCount(&[2000]),
             net: NetPreset::Cpu,
             train_steps: PerCount(&[28_000]),
             train_batch: Some(16),
@@ -1137,7 +1139,8 @@ mod tests {
         all.first = None;
         assert_eq!(tokens(Method::Dlp, &one, &all), 245.0);
         // Sizes by object count: the last entry holds for more objects.
-        assert_eq!((q.demos.at(1), q.demos.at(2), q.demos.at(6)), (500, 2000, 2000));
+        let first = q.first.as_ref().expect("quick keeps the first particles");
+        assert_eq!((first.at(1), first.at(2), first.at(6)), (12, 16, 16));
         // The quick plan trains each count on its own K.
         let firsts: Vec<Option<usize>> = build_plan(&q)
             .iter()
