@@ -770,13 +770,16 @@ pub fn reproduce(a: ReproduceArgs) -> Result<()> {
     let dirs: Vec<PathBuf> = plan.iter().map(|st| st.dir(&out)).collect();
     let records: Vec<Option<StageRecord>> =
         dirs.iter().map(|d| read_record(d)).collect::<Result<_>>()?;
-    let done = |i: usize| records[i].as_ref().is_some_and(|r| r.config == plan[i].config);
-    println!("reproduce --preset {name} → {}", out.display());
-    // What is left of each stage: a training stage killed part way resumes from its checkpoint.
-    let left_of = |i: usize| {
-        if done(i) { 0.0 } else { plan[i].est_secs * (1.0 - progress(&plan[i], &dirs[i], &s)) }
+    let mut records = records;
+    let done = |records: &[Option<StageRecord>], i: usize| {
+        records[i].as_ref().is_some_and(|r| r.config == plan[i].config)
     };
-    let total_est: f64 = (0..plan.len()).map(left_of).sum();
+    println!("reproduce --preset {name} → {}", out.display());
+    // What is left of each stage (a training stage killed part way resumes from its
+    // checkpoint), at the rates this run has measured so far.
+    let calib = Calibration::measure(&plan, &dirs, &records, &s);
+    let left_of = calib.left(&plan, &dirs, &records, &s);
+    let total_est: f64 = left_of.iter().sum();
     println!("{} stages, estimated {} left on 2 cores:", plan.len(), fmt_secs(total_est));
     for (i, st) in plan.iter().enumerate() {
         println!(
@@ -784,8 +787,21 @@ pub fn reproduce(a: ReproduceArgs) -> Result<()> {
             i + 1,
             st.kind,
             st.label,
-            if done(i) { "done".to_string() } else { format!("~{}", fmt_secs(left_of(i))) },
+            if done(&records, i) {
+                "done".to_string()
+            } else {
+                format!("~{}", fmt_secs(left_of[i]))
+            },
             dirs[i].file_name().map(|f| f.to_string_lossy().to_string()).unwrap_or_default()
+        );
+    }
+    if calib.0.is_empty() {
+        println!("(estimates at the rates of the 2-core AVX2 host the presets were sized on)");
+    } else {
+        println!(
+            "(estimates scaled by this run's measured time over estimated time: {}; other \
+             kinds at the rates of the 2-core AVX2 host the presets were sized on)",
+            calib.describe()
         );
     }
     if a.dry_run {
@@ -794,14 +810,16 @@ pub fn reproduce(a: ReproduceArgs) -> Result<()> {
     std::fs::create_dir_all(&out).with_context(|| format!("creating {}", out.display()))?;
     let t_run = Instant::now();
     let mut finished = Vec::with_capacity(plan.len());
-    let mut left = total_est;
     for (i, st) in plan.iter().enumerate() {
         let dir = &dirs[i];
         if let Some(r) = records[i].clone().filter(|r| r.config == st.config) {
             finished.push((r, true));
             continue;
         }
-        let est_left = left_of(i);
+        // Re-measured at each stage, so the stages already run correct the estimates.
+        let calib = Calibration::measure(&plan, &dirs, &records, &s);
+        let left_of = calib.left(&plan, &dirs, &records, &s);
+        let (est_left, left) = (left_of[i], left_of.iter().sum::<f64>());
         println!(
             "\n== [{}/{}] {} {} (est. {}, run elapsed {}, left ~{}) → {}",
             i + 1,
@@ -832,7 +850,7 @@ pub fn reproduce(a: ReproduceArgs) -> Result<()> {
         };
         write_atomic(&dir.join(STAGE_FILE), &serde_json::to_vec_pretty(&rec)?)?;
         println!("   done in {}", fmt_secs(rec.seconds));
-        left = (left - est_left).max(0.0);
+        records[i] = Some(rec.clone());
         finished.push((rec, false));
     }
     report(&out, &name, &s, &plan, &dirs, &finished, t_run.elapsed().as_secs_f64())?;
@@ -874,17 +892,16 @@ fn read_record(dir: &Path) -> Result<Option<StageRecord>> {
     Ok(Some(rec))
 }
 
-/// The fraction of a training stage its checkpoint in `dir` has done (0 for other stages and
-/// for a training that has not checkpointed yet): the policy's step over its steps, the DLP's
-/// finished epochs over its epochs.
+/// The share of a training stage's work its checkpoint in `dir` has done (0 for other stages
+/// and for a training that has not checkpointed yet): for a policy, the windows of its steps
+/// so far over those of all its steps (see [`train_work`]); for the DLP, its finished epochs
+/// over its epochs.
 fn progress(st: &Stage, dir: &Path, s: &Sizes) -> f64 {
-    let (state, key, total) = match &st.job {
-        Job::Train { steps, .. } => (dir.join(ec_diffusion::train::TRAINER_STATE), "step", *steps),
-        Job::Dlp { .. } => (
-            dir.join(crate::dlp::CHECKPOINT_DIR).join(ec_dlp::train::TRAINER_STATE),
-            "epoch",
-            s.dlp_epochs,
-        ),
+    let (state, key) = match &st.job {
+        Job::Train { .. } => (dir.join(ec_diffusion::train::TRAINER_STATE), "step"),
+        Job::Dlp { .. } => {
+            (dir.join(crate::dlp::CHECKPOINT_DIR).join(ec_dlp::train::TRAINER_STATE), "epoch")
+        }
         _ => return 0.0,
     };
     let done = std::fs::read(&state)
@@ -892,7 +909,110 @@ fn progress(st: &Stage, dir: &Path, s: &Sizes) -> f64 {
         .and_then(|b| serde_json::from_slice::<Value>(&b).ok())
         .and_then(|v| v[key].as_f64())
         .unwrap_or(0.0);
-    if total > 0 { (done / total as f64).clamp(0.0, 1.0) } else { 0.0 }
+    match &st.job {
+        Job::Train { steps, .. } => train_work(done, *steps, s.train_grow),
+        _ if s.dlp_epochs > 0 => (done / s.dlp_epochs as f64).clamp(0.0, 1.0),
+        _ => 0.0,
+    }
+}
+
+/// The share of a policy training's windows (its cost) that its first `step` steps take: two
+/// micro-batches per step before the batch growth at step `grow`, four after it.
+fn train_work(step: f64, steps: usize, grow: Option<usize>) -> f64 {
+    let n = steps as f64;
+    let g = grow.map_or(n, |g| (g as f64).min(n));
+    let total = 2.0 * g + 4.0 * (n - g);
+    if total <= 0.0 {
+        return 0.0;
+    }
+    let s = step.clamp(0.0, n);
+    (2.0 * s.min(g) + 4.0 * (s - g).max(0.0)) / total
+}
+
+/// What a policy training's `log.jsonl` in `dir` measured: the seconds between consecutive
+/// lines of one process and the share of the stage's work (see [`train_work`]) they did. Its
+/// `seconds` restart at each resume, so an interval across a restart is skipped. `None` without
+/// two such lines.
+fn logged_work(dir: &Path, steps: usize, grow: Option<usize>) -> Option<(f64, f64)> {
+    let text = std::fs::read_to_string(dir.join("log.jsonl")).ok()?;
+    let points: Vec<(f64, f64)> = text
+        .lines()
+        .filter_map(|l| serde_json::from_str::<Value>(l).ok())
+        .filter_map(|v| Some((v["step"].as_f64()?, v["seconds"].as_f64()?)))
+        .collect();
+    let (mut secs, mut work) = (0.0, 0.0);
+    for w in points.windows(2) {
+        let ((s0, t0), (s1, t1)) = (w[0], w[1]);
+        if s1 > s0 && t1 > t0 {
+            secs += t1 - t0;
+            work += train_work(s1, steps, grow) - train_work(s0, steps, grow);
+        }
+    }
+    (work > 0.0).then_some((secs, work))
+}
+
+/// This run's measured speed against the plan's estimates, by stage kind: the seconds its
+/// stages took over the seconds estimated for them. Finished stages count with their records,
+/// except those that resumed (a record counts only the last invocation); policy trainings count
+/// with their logs, finished or not. The estimates' rates are of one machine, so on another the
+/// time left is the estimate of each kind scaled by its measured ratio.
+#[derive(Debug, Default)]
+struct Calibration(std::collections::BTreeMap<&'static str, (f64, f64)>);
+
+impl Calibration {
+    fn measure(
+        plan: &[Stage],
+        dirs: &[PathBuf],
+        records: &[Option<StageRecord>],
+        s: &Sizes,
+    ) -> Self {
+        let mut c = Calibration::default();
+        for (i, st) in plan.iter().enumerate() {
+            let rec = records[i].as_ref().filter(|r| r.config == st.config);
+            let measured = match &st.job {
+                Job::Train { steps, .. } => logged_work(&dirs[i], *steps, s.train_grow)
+                    .map(|(secs, work)| (secs, work * st.est_secs)),
+                _ => None,
+            }
+            .or_else(|| rec.filter(|r| !r.resumed).map(|r| (r.seconds, st.est_secs)));
+            if let Some((secs, est)) = measured.filter(|&(_, est)| est > 0.0) {
+                let e = c.0.entry(st.kind).or_insert((0.0, 0.0));
+                e.0 += secs;
+                e.1 += est;
+            }
+        }
+        c
+    }
+
+    /// Seconds taken over seconds estimated for stages of this kind (1 if none measured).
+    fn ratio(&self, kind: &str) -> f64 {
+        self.0.get(kind).map_or(1.0, |&(secs, est)| secs / est)
+    }
+
+    /// The estimated seconds left of each stage: none for a finished one.
+    fn left(
+        &self,
+        plan: &[Stage],
+        dirs: &[PathBuf],
+        records: &[Option<StageRecord>],
+        s: &Sizes,
+    ) -> Vec<f64> {
+        plan.iter()
+            .enumerate()
+            .map(|(i, st)| {
+                if records[i].as_ref().is_some_and(|r| r.config == st.config) {
+                    0.0
+                } else {
+                    st.est_secs * (1.0 - progress(st, &dirs[i], s)) * self.ratio(st.kind)
+                }
+            })
+            .collect()
+    }
+
+    /// "policy 0.27, dlp 0.63": the measured ratios, for the plan's header.
+    fn describe(&self) -> String {
+        self.0.keys().map(|k| format!("{k} {:.2}", self.ratio(k))).collect::<Vec<_>>().join(", ")
+    }
 }
 
 /// The headline metric of an environment (the paper's main table): success rate on PushCube,
@@ -1181,18 +1301,71 @@ mod tests {
         // Nothing there yet: not finished, nothing done.
         assert!(read_record(dir).expect("no record").is_none());
         assert_eq!((progress(policy, dir, &s), progress(dlp, dir, &s)), (0.0, 0.0));
-        // A policy checkpoint a quarter of the way in, a DLP one half way.
-        let quarter = s.train_steps.at(1) / 4;
-        std::fs::write(dir.join("trainer.json"), format!(r#"{{"step": {quarter}}}"#))
-            .expect("write");
+        // A policy checkpoint at step 7,000 of 28,000, a DLP one half way. The policy steps
+        // cost two micro-batches up to step 6,000 and four after it, so 7,000 steps are
+        // 2·6,000 + 4·1,000 of the 2·6,000 + 4·22,000 micro-batches.
+        assert_eq!((s.train_steps.at(1), s.train_grow), (28_000, Some(6_000)));
+        std::fs::write(dir.join("trainer.json"), br#"{"step": 7000}"#).expect("write");
         std::fs::create_dir_all(dir.join("checkpoint")).expect("mkdir");
         std::fs::write(dir.join("checkpoint/trainer.json"), br#"{"epoch": 3}"#).expect("write");
-        assert_eq!(progress(policy, dir, &s), 0.25);
+        assert!((progress(policy, dir, &s) - 0.16).abs() < 1e-12);
         assert_eq!(progress(dlp, dir, &s), 0.5);
+        assert_eq!(train_work(28_000.0, 28_000, None), 1.0);
+        assert_eq!(train_work(7_000.0, 28_000, None), 0.25);
         assert_eq!(progress(&plan[0], dir, &s), 0.0, "an image stage has no checkpoint");
         // A record that does not parse is an error naming the file, not a stage to redo.
         std::fs::write(dir.join(STAGE_FILE), b"{ torn").expect("write");
         let e = format!("{:#}", read_record(dir).expect_err("torn record"));
         assert!(e.contains(STAGE_FILE), "{e}");
+    }
+
+    #[test]
+    fn the_estimates_are_scaled_by_the_measured_rates() {
+        let tmp = tempfile::tempdir().expect("tempdir");
+        let s = sizes(Preset::Quick);
+        let plan = build_plan(&s);
+        let dirs: Vec<PathBuf> = plan.iter().map(|st| st.dir(tmp.path())).collect();
+        let mut records: Vec<Option<StageRecord>> = vec![None; plan.len()];
+        let no_data = Calibration::measure(&plan, &dirs, &records, &s);
+        assert!(no_data.0.is_empty());
+        assert_eq!(no_data.left(&plan, &dirs, &records, &s)[0], plan[0].est_secs);
+        // The DLP stage finished in a quarter of its estimate, in one invocation.
+        let d = plan.iter().position(|st| st.kind == "dlp").expect("a DLP stage");
+        let record = |secs: f64, resumed: bool| StageRecord {
+            kind: plan[d].kind.into(),
+            label: plan[d].label.clone(),
+            config: plan[d].config.clone(),
+            seconds: secs,
+            resumed,
+            result: Value::Null,
+        };
+        records[d] = Some(record(plan[d].est_secs / 4.0, false));
+        // The first policy: a log of 1,000 steps before the growth in 100 s, a resume (its
+        // clock restarts: not an interval), then 1,000 steps after the growth in 300 s.
+        let p = plan.iter().position(|st| st.kind == "policy").expect("a policy stage");
+        std::fs::create_dir_all(&dirs[p]).expect("mkdir");
+        let log = [(1000, 10.0), (2000, 110.0), (2000, 5.0), (7000, 1.0), (8000, 301.0)]
+            .map(|(step, secs)| format!(r#"{{"step": {step}, "loss": 0.1, "seconds": {secs}}}"#))
+            .join("\n");
+        std::fs::write(dirs[p].join("log.jsonl"), log).expect("write");
+        std::fs::write(dirs[p].join("trainer.json"), br#"{"step": 8000}"#).expect("write");
+        let c = Calibration::measure(&plan, &dirs, &records, &s);
+        let Job::Train { steps, .. } = plan[p].job else { unreachable!() };
+        let est = plan[p].est_secs / (2.0 * 6000.0 + 4.0 * (steps as f64 - 6000.0));
+        assert!((c.ratio("policy") - 400.0 / (est * (2.0 * 1000.0 + 4.0 * 1000.0))).abs() < 1e-9);
+        assert!((c.ratio("dlp") - 0.25).abs() < 1e-12);
+        assert_eq!(c.ratio("eval"), 1.0, "not measured: as estimated");
+        let left = c.left(&plan, &dirs, &records, &s);
+        assert_eq!(left[d], 0.0, "finished");
+        let done = train_work(8000.0, steps, s.train_grow);
+        assert!((left[p] - plan[p].est_secs * (1.0 - done) * c.ratio("policy")).abs() < 1e-6);
+        // The second policy has no log yet: it takes the first one's ratio.
+        let p2 = plan.iter().rposition(|st| st.kind == "policy").expect("two policies");
+        assert!((left[p2] - plan[p2].est_secs * c.ratio("policy")).abs() < 1e-6);
+        // A resumed record counts only its last invocation: it does not measure.
+        records[d] = Some(record(1.0, true));
+        let c = Calibration::measure(&plan, &dirs, &records, &s);
+        assert_eq!(c.ratio("dlp"), 1.0);
+        assert!(c.describe().starts_with("policy "), "{}", c.describe());
     }
 }
