@@ -28,6 +28,12 @@ use std::time::Instant;
 const PAPER_RESULTS: &str = include_str!("paper-results.json");
 /// Marks a finished stage: its configuration, result and wall time.
 const STAGE_FILE: &str = "stage.json";
+/// The wall time a resumable stage has spent over its invocations so far, rewritten every
+/// [`CLOCK_EVERY`] while it runs.
+const CLOCK_FILE: &str = "stage-clock.json";
+const CLOCK_FORMAT: &str = "ec-reproduce-stage-clock";
+const CLOCK_VERSION: u32 = 1;
+const CLOCK_EVERY: std::time::Duration = std::time::Duration::from_secs(30);
 const REPORT_FILE: &str = "REPORT.md";
 const RESULTS_FILE: &str = "results.json";
 
@@ -529,6 +535,120 @@ struct StageRecord {
     seconds: f64,
     resumed: bool,
     result: Value,
+    /// Wall time over every invocation of a resumable stage (see [`StageClock`]); `None` in
+    /// records written before it was kept, which count `seconds`.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    total_seconds: Option<f64>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    invocations: Option<u32>,
+}
+
+impl StageRecord {
+    /// The stage's wall time over all its invocations.
+    fn spent(&self) -> f64 {
+        self.total_seconds.unwrap_or(self.seconds)
+    }
+}
+
+/// The wall time a resumable stage spent in its earlier invocations, so that one spread over
+/// several sittings reports all of it. Work lost to a kill (steps after the last checkpoint)
+/// is counted: it was spent.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+struct StageClock {
+    format: String,
+    version: u32,
+    seconds: f64,
+    invocations: u32,
+}
+
+impl StageClock {
+    fn new(seconds: f64, invocations: u32) -> Self {
+        StageClock { format: CLOCK_FORMAT.into(), version: CLOCK_VERSION, seconds, invocations }
+    }
+
+    /// The clock of `dir`. Without one (a new stage, or one begun before clocks were kept), a
+    /// policy training counts what its log kept: per process, the seconds of its last line
+    /// (the log is trimmed to the checkpoint, so the steps lost to a kill are not counted).
+    fn load(dir: &Path, job: &Job) -> Result<Self> {
+        let path = dir.join(CLOCK_FILE);
+        match std::fs::read(&path) {
+            Ok(b) => {
+                let c: StageClock = serde_json::from_slice(&b).with_context(|| {
+                    format!(
+                        "{}: not a stage clock (delete it to restart the count)",
+                        path.display()
+                    )
+                })?;
+                if c.format != CLOCK_FORMAT || c.version != CLOCK_VERSION {
+                    bail!(
+                        "{}: format {:?} version {}, expected {CLOCK_FORMAT:?} version {CLOCK_VERSION}",
+                        path.display(),
+                        c.format,
+                        c.version
+                    );
+                }
+                if !(c.seconds.is_finite() && c.seconds >= 0.0) {
+                    bail!("{}: seconds {} is not a duration", path.display(), c.seconds);
+                }
+                Ok(c)
+            }
+            Err(e) if e.kind() == std::io::ErrorKind::NotFound => Ok(match job {
+                Job::Train { .. } => {
+                    let (secs, runs) = logged_processes(dir);
+                    StageClock::new(secs, runs)
+                }
+                _ => StageClock::new(0.0, 0),
+            }),
+            Err(e) => Err(e).with_context(|| path.display().to_string()),
+        }
+    }
+
+    fn save(&self, dir: &Path) -> Result<()> {
+        let path = dir.join(CLOCK_FILE);
+        write_atomic(&path, &serde_json::to_vec_pretty(self)?)
+            .with_context(|| format!("writing {}", path.display()))
+    }
+}
+
+/// Keeps `dir`'s [`StageClock`] up to date while a stage runs: `before` plus the time since
+/// it started, rewritten every `every` by a thread that stops when this is dropped.
+struct Ticking {
+    stop: std::sync::Arc<std::sync::atomic::AtomicBool>,
+    thread: Option<std::thread::JoinHandle<()>>,
+}
+
+impl Ticking {
+    fn start(dir: &Path, before: StageClock, t0: Instant, every: std::time::Duration) -> Self {
+        use std::sync::atomic::{AtomicBool, Ordering};
+        let stop = std::sync::Arc::new(AtomicBool::new(false));
+        let (flag, dir) = (stop.clone(), dir.to_path_buf());
+        let thread = std::thread::spawn(move || {
+            let mut last = Instant::now();
+            while !flag.load(Ordering::Relaxed) {
+                std::thread::sleep(every.min(std::time::Duration::from_millis(200)));
+                if last.elapsed() >= every {
+                    last = Instant::now();
+                    let now = StageClock::new(
+                        before.seconds + t0.elapsed().as_secs_f64(),
+                        before.invocations + 1,
+                    );
+                    if let Err(e) = now.save(&dir) {
+                        eprintln!("warning: {:#} (the stage's time will be undercounted)", e);
+                    }
+                }
+            }
+        });
+        Ticking { stop, thread: Some(thread) }
+    }
+}
+
+impl Drop for Ticking {
+    fn drop(&mut self) {
+        self.stop.store(true, std::sync::atomic::Ordering::Relaxed);
+        if let Some(t) = self.thread.take() {
+            let _ = t.join();
+        }
+    }
 }
 
 fn env_name(t: Task) -> EnvName {
@@ -795,14 +915,19 @@ pub fn reproduce(a: ReproduceArgs) -> Result<()> {
             dirs[i].file_name().map(|f| f.to_string_lossy().to_string()).unwrap_or_default()
         );
     }
-    if calib.0.is_empty() {
-        println!("(estimates at the rates of the 2-core AVX2 host the presets were sized on)");
-    } else {
-        println!(
-            "(estimates scaled by this run's measured time over estimated time: {}; other \
-             kinds at the rates of the 2-core AVX2 host the presets were sized on)",
+    let host = "the rates of the 2-core AVX2 host the presets were sized on";
+    let unmeasured = plan.iter().any(|st| !calib.0.contains_key(st.kind));
+    match (calib.0.is_empty(), unmeasured) {
+        (true, _) => println!("(estimates at {host})"),
+        (false, true) => println!(
+            "(estimates scaled by this run's measured time over estimated time: {}; other kinds \
+             at {host})",
             calib.describe()
-        );
+        ),
+        (false, false) => println!(
+            "(estimates scaled by this run's measured time over estimated time: {})",
+            calib.describe()
+        ),
     }
     if a.dry_run {
         return Ok(());
@@ -837,19 +962,42 @@ pub fn reproduce(a: ReproduceArgs) -> Result<()> {
             std::fs::remove_dir_all(dir).with_context(|| format!("clearing {}", dir.display()))?;
         }
         std::fs::create_dir_all(dir)?;
+        let before =
+            if st.resumable { StageClock::load(dir, &st.job)? } else { StageClock::new(0.0, 0) };
+        if before.invocations > 0 {
+            println!(
+                "   resuming after {} invocation(s) of {} in all",
+                before.invocations,
+                fmt_secs(before.seconds)
+            );
+        }
         let t0 = Instant::now();
+        let ticking = st.resumable.then(|| Ticking::start(dir, before.clone(), t0, CLOCK_EVERY));
         let result = run_job(st, dir, &dirs, &s)
             .with_context(|| format!("stage {} {} ({})", st.kind, st.label, dir.display()))?;
+        drop(ticking);
+        let seconds = t0.elapsed().as_secs_f64();
         let rec = StageRecord {
             kind: st.kind.into(),
             label: st.label.clone(),
             config: st.config.clone(),
-            seconds: t0.elapsed().as_secs_f64(),
+            seconds,
             resumed,
             result,
+            total_seconds: Some(before.seconds + seconds),
+            invocations: Some(before.invocations + 1),
         };
         write_atomic(&dir.join(STAGE_FILE), &serde_json::to_vec_pretty(&rec)?)?;
-        println!("   done in {}", fmt_secs(rec.seconds));
+        if rec.invocations > Some(1) {
+            println!(
+                "   done in {} ({} over {} invocations)",
+                fmt_secs(seconds),
+                fmt_secs(rec.spent()),
+                before.invocations + 1
+            );
+        } else {
+            println!("   done in {}", fmt_secs(seconds));
+        }
         records[i] = Some(rec.clone());
         finished.push((rec, false));
     }
@@ -949,6 +1097,27 @@ fn logged_work(dir: &Path, steps: usize, grow: Option<usize>) -> Option<(f64, f6
         }
     }
     (work > 0.0).then_some((secs, work))
+}
+
+/// The wall time a policy training's `log.jsonl` in `dir` kept, and in how many processes:
+/// each process's last `seconds` (they restart at each resume). (0, 0) without a log.
+fn logged_processes(dir: &Path) -> (f64, u32) {
+    let Ok(text) = std::fs::read_to_string(dir.join("log.jsonl")) else { return (0.0, 0) };
+    let (mut total, mut runs, mut last) = (0.0, 0, f64::INFINITY);
+    for secs in text
+        .lines()
+        .filter_map(|l| serde_json::from_str::<Value>(l).ok())
+        .filter_map(|v| v["seconds"].as_f64())
+    {
+        if secs < last {
+            runs += 1;
+        } else {
+            total -= last;
+        }
+        total += secs;
+        last = secs;
+    }
+    (total, runs)
 }
 
 /// This run's measured speed against the plan's estimates, by stage kind: the seconds its
@@ -1065,12 +1234,13 @@ fn report(
     writeln!(md, "# EC-Diffuser reproduction: preset `{name}`\n")?;
     writeln!(
         md,
-        "Run directory `{}`; {} stages ({} run now, {} reused from earlier runs); wall time of this invocation {}.\n",
+        "Run directory `{}`; {} stages ({} run now, {} reused from earlier invocations); wall time of this invocation {}; the stages' wall times over all invocations add up to {}.\n",
         out.display(),
         plan.len(),
         records.iter().filter(|r| !r.1).count(),
         records.iter().filter(|r| r.1).count(),
-        fmt_secs(run_secs)
+        fmt_secs(run_secs),
+        fmt_secs(records.iter().map(|(r, _)| r.spent()).sum())
     )?;
     if name == "smoke" {
         writeln!(
@@ -1172,6 +1342,10 @@ fn report(
         "Taken at the final step of each episode (ec-diffuser-spec §4): **success** = every object within its threshold (cubes: xy distance < 0.04 m; T-blocks: yaw distance < 0.3 rad); **success_frac** = fraction of objects within it; **avg / max obj dist** = mean / max over objects of the xy distance to the goal (m); **avg ori dist** = mean over T-blocks of |yaw − yaw_goal| the shorter way round (rad, ≤ π). The MPC policy samples a plan at every step from the current observation and the goal and executes its first action."
     )?;
     writeln!(md, "\n## Stages, training times and plots\n")?;
+    writeln!(
+        md,
+        "Wall time over all the invocations of a stage (a resumed one names how many it took).\n"
+    )?;
     writeln!(md, "| # | stage | label | wall time | status | output |")?;
     writeln!(md, "|---|---|---|---|---|---|")?;
     for (i, (r, cached)) in records.iter().enumerate() {
@@ -1180,10 +1354,11 @@ fn report(
         if let Some(p) = r.result["loss_png"].as_str() {
             write!(link, " [loss]({d}/{p})")?;
         }
-        let status = match (cached, r.resumed) {
-            (true, _) => "reused",
-            (false, true) => "resumed",
-            (false, false) => "ran",
+        let status = match (cached, r.resumed, r.invocations) {
+            (true, ..) => "reused".to_string(),
+            (false, true, Some(n)) => format!("resumed ({n} invocations)"),
+            (false, true, None) => "resumed".to_string(),
+            (false, false, _) => "ran".to_string(),
         };
         writeln!(
             md,
@@ -1191,7 +1366,7 @@ fn report(
             i + 1,
             r.kind,
             r.label,
-            fmt_secs(r.seconds)
+            fmt_secs(r.spent())
         )?;
     }
     writeln!(md, "\n### The equivalent commands\n")?;
@@ -1211,9 +1386,10 @@ fn report(
     let stages: Vec<Value> = records
         .iter()
         .enumerate()
-        .map(|(i, (r, cached))| json!({"kind": r.kind, "label": r.label, "dir": rel(out, &dirs[i]), "seconds": r.seconds, "reused": cached, "resumed": r.resumed}))
+        .map(|(i, (r, cached))| json!({"kind": r.kind, "label": r.label, "dir": rel(out, &dirs[i]), "seconds": r.seconds, "total_seconds": r.spent(), "invocations": r.invocations, "reused": cached, "resumed": r.resumed}))
         .collect();
-    let results = json!({"format": "ec-reproduce-results", "version": 2, "preset": name, "sizes": s, "table": rows_json, "evals": evals.iter().map(|(_, r)| r).collect::<Vec<_>>(), "stages": stages, "wall_seconds": run_secs});
+    let stage_secs: f64 = records.iter().map(|(r, _)| r.spent()).sum();
+    let results = json!({"format": "ec-reproduce-results", "version": 3, "stage_seconds": stage_secs, "preset": name, "sizes": s, "table": rows_json, "evals": evals.iter().map(|(_, r)| r).collect::<Vec<_>>(), "stages": stages, "wall_seconds": run_secs});
     write_atomic(&out.join(RESULTS_FILE), &serde_json::to_vec_pretty(&results)?)?;
     Ok(())
 }
@@ -1338,6 +1514,8 @@ mod tests {
             seconds: secs,
             resumed,
             result: Value::Null,
+            total_seconds: None,
+            invocations: None,
         };
         records[d] = Some(record(plan[d].est_secs / 4.0, false));
         // The first policy: a log of 1,000 steps before the growth in 100 s, a resume (its
@@ -1367,5 +1545,56 @@ mod tests {
         let c = Calibration::measure(&plan, &dirs, &records, &s);
         assert_eq!(c.ratio("dlp"), 1.0);
         assert!(c.describe().starts_with("policy "), "{}", c.describe());
+    }
+
+    #[test]
+    fn a_stage_clock_counts_every_invocation() {
+        let tmp = tempfile::tempdir().expect("tempdir");
+        let dir = tmp.path();
+        let plan = build_plan(&sizes(Preset::Quick));
+        let policy = plan.iter().find(|st| st.kind == "policy").expect("a policy stage");
+        let dlp = plan.iter().find(|st| st.kind == "dlp").expect("a DLP stage");
+        // Nothing yet.
+        assert_eq!(StageClock::load(dir, &policy.job).expect("none"), StageClock::new(0.0, 0));
+        // A policy begun before clocks were kept: its log's processes, 110 s and then 301 s.
+        let log = [(1000, 10.0), (2000, 110.0), (2100, 5.0), (7000, 1.0), (8000, 301.0)]
+            .map(|(step, secs)| format!(r#"{{"step": {step}, "seconds": {secs}}}"#))
+            .join("\n");
+        std::fs::write(dir.join("log.jsonl"), log).expect("write");
+        assert_eq!(logged_processes(dir), (110.0 + 5.0 + 301.0, 3));
+        let before = StageClock::load(dir, &policy.job).expect("from the log");
+        assert_eq!(before, StageClock::new(416.0, 3));
+        assert_eq!(StageClock::load(dir, &dlp.job).expect("no log"), StageClock::new(0.0, 0));
+        // While the stage runs, the clock is rewritten with the time so far.
+        let t0 = Instant::now();
+        let ticking = Ticking::start(dir, before.clone(), t0, std::time::Duration::from_millis(20));
+        std::thread::sleep(std::time::Duration::from_millis(300));
+        drop(ticking);
+        let now = StageClock::load(dir, &policy.job).expect("the clock");
+        assert_eq!(now.invocations, 4);
+        assert!(now.seconds > 416.0 && now.seconds <= 416.0 + t0.elapsed().as_secs_f64());
+        // A bad clock is an error naming the file.
+        std::fs::write(dir.join(CLOCK_FILE), b"{ torn").expect("write");
+        let e = format!("{:#}", StageClock::load(dir, &policy.job).expect_err("torn"));
+        assert!(e.contains(CLOCK_FILE), "{e}");
+        let mut other = StageClock::new(1.0, 1);
+        other.version = 99;
+        other.save(dir).expect("save");
+        let e = format!("{:#}", StageClock::load(dir, &policy.job).expect_err("version"));
+        assert!(e.contains(CLOCK_FILE) && e.contains("99"), "{e}");
+        // A record counts its total where it has one.
+        let mut r = StageRecord {
+            kind: "policy".into(),
+            label: "x".into(),
+            config: Value::Null,
+            seconds: 10.0,
+            resumed: true,
+            result: Value::Null,
+            total_seconds: None,
+            invocations: None,
+        };
+        assert_eq!(r.spent(), 10.0);
+        r.total_seconds = Some(50.0);
+        assert_eq!(r.spent(), 50.0);
     }
 }
