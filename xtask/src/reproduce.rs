@@ -544,6 +544,26 @@ struct StageRecord {
 }
 
 impl StageRecord {
+    /// The record of `st` finished by an invocation of `seconds` after `before`.
+    fn finished(
+        st: &Stage,
+        seconds: f64,
+        resumed: bool,
+        result: Value,
+        before: &StageClock,
+    ) -> Self {
+        StageRecord {
+            kind: st.kind.into(),
+            label: st.label.clone(),
+            config: st.config.clone(),
+            seconds,
+            resumed,
+            result,
+            total_seconds: Some(before.seconds + seconds),
+            invocations: Some(before.invocations + 1),
+        }
+    }
+
     /// The stage's wall time over all its invocations.
     fn spent(&self) -> f64 {
         self.total_seconds.unwrap_or(self.seconds)
@@ -566,40 +586,46 @@ impl StageClock {
         StageClock { format: CLOCK_FORMAT.into(), version: CLOCK_VERSION, seconds, invocations }
     }
 
-    /// The clock of `dir`. Without one (a new stage, or one begun before clocks were kept), a
-    /// policy training counts what its log kept: per process, the seconds of its last line
-    /// (the log is trimmed to the checkpoint, so the steps lost to a kill are not counted).
-    fn load(dir: &Path, job: &Job) -> Result<Self> {
+    /// The clock of `dir`, validated; `None` if there is none.
+    fn load(dir: &Path) -> Result<Option<Self>> {
         let path = dir.join(CLOCK_FILE);
-        match std::fs::read(&path) {
-            Ok(b) => {
-                let c: StageClock = serde_json::from_slice(&b).with_context(|| {
-                    format!(
-                        "{}: not a stage clock (delete it to restart the count)",
-                        path.display()
-                    )
-                })?;
-                if c.format != CLOCK_FORMAT || c.version != CLOCK_VERSION {
-                    bail!(
-                        "{}: format {:?} version {}, expected {CLOCK_FORMAT:?} version {CLOCK_VERSION}",
-                        path.display(),
-                        c.format,
-                        c.version
-                    );
-                }
-                if !(c.seconds.is_finite() && c.seconds >= 0.0) {
-                    bail!("{}: seconds {} is not a duration", path.display(), c.seconds);
-                }
-                Ok(c)
+        let b = match std::fs::read(&path) {
+            Ok(b) => b,
+            Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(None),
+            Err(e) => return Err(e).with_context(|| path.display().to_string()),
+        };
+        let c: StageClock = serde_json::from_slice(&b)
+            .with_context(|| format!("{}: not a stage clock", path.display()))?;
+        if c.format != CLOCK_FORMAT || c.version != CLOCK_VERSION {
+            bail!(
+                "{}: format {:?} version {}, expected {CLOCK_FORMAT:?} version {CLOCK_VERSION}",
+                path.display(),
+                c.format,
+                c.version
+            );
+        }
+        if !(c.seconds.is_finite() && c.seconds >= 0.0) {
+            bail!("{}: seconds {} is not a duration", path.display(), c.seconds);
+        }
+        Ok(Some(c))
+    }
+
+    /// The time a stage about to run in `dir` spent before. Without a clock (a new stage, or
+    /// one begun before clocks were kept), a policy training counts what its log kept (see
+    /// [`logged_processes`]). The clock is bookkeeping, so a bad one is a warning, not a reason
+    /// to stop a run hours in: the count then restarts from the log.
+    fn before(dir: &Path, job: &Job) -> Self {
+        match StageClock::load(dir) {
+            Ok(Some(c)) => return c,
+            Ok(None) => {}
+            Err(e) => eprintln!("warning: {e:#}; the stage's earlier time is counted afresh"),
+        }
+        match job {
+            Job::Train { .. } => {
+                let (secs, runs) = logged_processes(dir);
+                StageClock::new(secs, runs)
             }
-            Err(e) if e.kind() == std::io::ErrorKind::NotFound => Ok(match job {
-                Job::Train { .. } => {
-                    let (secs, runs) = logged_processes(dir);
-                    StageClock::new(secs, runs)
-                }
-                _ => StageClock::new(0.0, 0),
-            }),
-            Err(e) => Err(e).with_context(|| path.display().to_string()),
+            _ => StageClock::new(0.0, 0),
         }
     }
 
@@ -888,9 +914,8 @@ pub fn reproduce(a: ReproduceArgs) -> Result<()> {
     let plan = build_plan(&s);
     check_envs(&plan)?;
     let dirs: Vec<PathBuf> = plan.iter().map(|st| st.dir(&out)).collect();
-    let records: Vec<Option<StageRecord>> =
+    let mut records: Vec<Option<StageRecord>> =
         dirs.iter().map(|d| read_record(d)).collect::<Result<_>>()?;
-    let mut records = records;
     let done = |records: &[Option<StageRecord>], i: usize| {
         records[i].as_ref().is_some_and(|r| r.config == plan[i].config)
     };
@@ -916,7 +941,8 @@ pub fn reproduce(a: ReproduceArgs) -> Result<()> {
         );
     }
     let host = "the rates of the 2-core AVX2 host the presets were sized on";
-    let unmeasured = plan.iter().any(|st| !calib.0.contains_key(st.kind));
+    let unmeasured =
+        plan.iter().enumerate().any(|(i, st)| !done(&records, i) && !calib.0.contains_key(st.kind));
     match (calib.0.is_empty(), unmeasured) {
         (true, _) => println!("(estimates at {host})"),
         (false, true) => println!(
@@ -963,7 +989,7 @@ pub fn reproduce(a: ReproduceArgs) -> Result<()> {
         }
         std::fs::create_dir_all(dir)?;
         let before =
-            if st.resumable { StageClock::load(dir, &st.job)? } else { StageClock::new(0.0, 0) };
+            if st.resumable { StageClock::before(dir, &st.job) } else { StageClock::new(0.0, 0) };
         if before.invocations > 0 {
             println!(
                 "   resuming after {} invocation(s) of {} in all",
@@ -977,16 +1003,7 @@ pub fn reproduce(a: ReproduceArgs) -> Result<()> {
             .with_context(|| format!("stage {} {} ({})", st.kind, st.label, dir.display()))?;
         drop(ticking);
         let seconds = t0.elapsed().as_secs_f64();
-        let rec = StageRecord {
-            kind: st.kind.into(),
-            label: st.label.clone(),
-            config: st.config.clone(),
-            seconds,
-            resumed,
-            result,
-            total_seconds: Some(before.seconds + seconds),
-            invocations: Some(before.invocations + 1),
-        };
+        let rec = StageRecord::finished(st, seconds, resumed, result, &before);
         write_atomic(&dir.join(STAGE_FILE), &serde_json::to_vec_pretty(&rec)?)?;
         if rec.invocations > Some(1) {
             println!(
@@ -1100,13 +1117,23 @@ fn logged_work(dir: &Path, steps: usize, grow: Option<usize>) -> Option<(f64, f6
 }
 
 /// The wall time a policy training's `log.jsonl` in `dir` kept, and in how many processes:
-/// each process's last `seconds` (they restart at each resume). (0, 0) without a log.
+/// each process's last `seconds` (they restart at each resume, which is how a new process is
+/// told: its first line comes `log_every` steps after its checkpoint, the previous process's
+/// last at least that far after its own start). Only lines up to the checkpoint count, as
+/// `train` keeps them, so the steps lost to kills and each process's start-up are left out.
+/// (0, 0) without a log.
 fn logged_processes(dir: &Path) -> (f64, u32) {
     let Ok(text) = std::fs::read_to_string(dir.join("log.jsonl")) else { return (0.0, 0) };
+    let checkpoint = std::fs::read(dir.join(ec_diffusion::train::TRAINER_STATE))
+        .ok()
+        .and_then(|b| serde_json::from_slice::<Value>(&b).ok())
+        .and_then(|v| v["step"].as_f64())
+        .unwrap_or(0.0);
     let (mut total, mut runs, mut last) = (0.0, 0, f64::INFINITY);
     for secs in text
         .lines()
         .filter_map(|l| serde_json::from_str::<Value>(l).ok())
+        .filter(|v| v["step"].as_f64().is_some_and(|s| s <= checkpoint))
         .filter_map(|v| v["seconds"].as_f64())
     {
         if secs < last {
@@ -1356,8 +1383,8 @@ fn report(
         }
         let status = match (cached, r.resumed, r.invocations) {
             (true, ..) => "reused".to_string(),
-            (false, true, Some(n)) => format!("resumed ({n} invocations)"),
-            (false, true, None) => "resumed".to_string(),
+            (false, true, Some(n)) if n > 1 => format!("resumed ({n} invocations)"),
+            (false, true, _) => "resumed".to_string(),
             (false, false, _) => "ran".to_string(),
         };
         writeln!(
@@ -1518,11 +1545,12 @@ mod tests {
             invocations: None,
         };
         records[d] = Some(record(plan[d].est_secs / 4.0, false));
-        // The first policy: a log of 1,000 steps before the growth in 100 s, a resume (its
-        // clock restarts: not an interval), then 1,000 steps after the growth in 300 s.
+        // The first policy: a log of 1,000 steps before the growth in 100 s, then a process
+        // resumed at step 7,000 (its clock restarts, so the pair across it is no interval) that
+        // did 1,000 steps after the growth in 300 s.
         let p = plan.iter().position(|st| st.kind == "policy").expect("a policy stage");
         std::fs::create_dir_all(&dirs[p]).expect("mkdir");
-        let log = [(1000, 10.0), (2000, 110.0), (2000, 5.0), (7000, 1.0), (8000, 301.0)]
+        let log = [(1000, 10.0), (2000, 110.0), (7000, 3.0), (8000, 303.0)]
             .map(|(step, secs)| format!(r#"{{"step": {step}, "loss": 0.1, "seconds": {secs}}}"#))
             .join("\n");
         std::fs::write(dirs[p].join("log.jsonl"), log).expect("write");
@@ -1555,46 +1583,46 @@ mod tests {
         let policy = plan.iter().find(|st| st.kind == "policy").expect("a policy stage");
         let dlp = plan.iter().find(|st| st.kind == "dlp").expect("a DLP stage");
         // Nothing yet.
-        assert_eq!(StageClock::load(dir, &policy.job).expect("none"), StageClock::new(0.0, 0));
-        // A policy begun before clocks were kept: its log's processes, 110 s and then 301 s.
-        let log = [(1000, 10.0), (2000, 110.0), (2100, 5.0), (7000, 1.0), (8000, 301.0)]
+        assert_eq!(StageClock::load(dir).expect("none"), None);
+        assert_eq!(StageClock::before(dir, &policy.job), StageClock::new(0.0, 0));
+        // A policy begun before clocks were kept: three processes, the last killed after its
+        // checkpoint at step 3,000, so its lines past it do not count (`train` trims them).
+        let log = [(1000, 100.0), (2000, 200.0), (2100, 12.0), (3000, 95.0), (3100, 11.0)]
             .map(|(step, secs)| format!(r#"{{"step": {step}, "seconds": {secs}}}"#))
             .join("\n");
         std::fs::write(dir.join("log.jsonl"), log).expect("write");
-        assert_eq!(logged_processes(dir), (110.0 + 5.0 + 301.0, 3));
-        let before = StageClock::load(dir, &policy.job).expect("from the log");
-        assert_eq!(before, StageClock::new(416.0, 3));
-        assert_eq!(StageClock::load(dir, &dlp.job).expect("no log"), StageClock::new(0.0, 0));
+        std::fs::write(dir.join("trainer.json"), br#"{"step": 3000}"#).expect("write");
+        assert_eq!(logged_processes(dir), (200.0 + 95.0, 2));
+        let before = StageClock::before(dir, &policy.job);
+        assert_eq!(before, StageClock::new(295.0, 2));
+        assert_eq!(StageClock::before(dir, &dlp.job), StageClock::new(0.0, 0), "not a policy");
         // While the stage runs, the clock is rewritten with the time so far.
         let t0 = Instant::now();
         let ticking = Ticking::start(dir, before.clone(), t0, std::time::Duration::from_millis(20));
         std::thread::sleep(std::time::Duration::from_millis(300));
         drop(ticking);
-        let now = StageClock::load(dir, &policy.job).expect("the clock");
-        assert_eq!(now.invocations, 4);
-        assert!(now.seconds > 416.0 && now.seconds <= 416.0 + t0.elapsed().as_secs_f64());
-        // A bad clock is an error naming the file.
+        let now = StageClock::load(dir).expect("valid").expect("the clock");
+        assert_eq!(now.invocations, 3);
+        assert!(now.seconds > 295.0 && now.seconds <= 295.0 + t0.elapsed().as_secs_f64());
+        assert_eq!(StageClock::before(dir, &policy.job), now, "the clock, not the log");
+        // The record of the invocation that finishes it adds its time to the earlier ones.
+        let rec = StageRecord::finished(policy, 7.0, true, Value::Null, &now);
+        assert_eq!((rec.seconds, rec.spent(), rec.invocations), (7.0, now.seconds + 7.0, Some(4)));
+        // A bad clock is an error naming the file; the run goes on counting from the log.
         std::fs::write(dir.join(CLOCK_FILE), b"{ torn").expect("write");
-        let e = format!("{:#}", StageClock::load(dir, &policy.job).expect_err("torn"));
+        let e = format!("{:#}", StageClock::load(dir).expect_err("torn"));
         assert!(e.contains(CLOCK_FILE), "{e}");
+        assert_eq!(StageClock::before(dir, &policy.job), StageClock::new(295.0, 2));
         let mut other = StageClock::new(1.0, 1);
         other.version = 99;
         other.save(dir).expect("save");
-        let e = format!("{:#}", StageClock::load(dir, &policy.job).expect_err("version"));
+        let e = format!("{:#}", StageClock::load(dir).expect_err("version"));
         assert!(e.contains(CLOCK_FILE) && e.contains("99"), "{e}");
-        // A record counts its total where it has one.
-        let mut r = StageRecord {
-            kind: "policy".into(),
-            label: "x".into(),
-            config: Value::Null,
-            seconds: 10.0,
-            resumed: true,
-            result: Value::Null,
-            total_seconds: None,
-            invocations: None,
-        };
-        assert_eq!(r.spent(), 10.0);
-        r.total_seconds = Some(50.0);
-        assert_eq!(r.spent(), 50.0);
+        // A record written before the totals were kept counts its last invocation.
+        let old = r#"{"kind": "policy", "label": "x", "config": null, "seconds": 10.0,
+            "resumed": true, "result": null}"#;
+        std::fs::write(dir.join(STAGE_FILE), old).expect("write");
+        let r = read_record(dir).expect("an old record").expect("a record");
+        assert_eq!((r.spent(), r.invocations), (10.0, None));
     }
 }
