@@ -42,7 +42,8 @@ pub enum Preset {
     /// The whole pipeline at toy sizes, minutes on 2 cores (CI): plumbing, not quality.
     Smoke,
     /// PushCube 1 and 2 cubes from pixels with the settings measured to work on a 2-core CPU
-    /// (default; about 12 hours there, resumable: docs/ARCHITECTURE.md, "Presets").
+    /// (default; several hours there, resumable: `--dry-run` estimates them; on the AVX-512
+    /// host the 1-cube half took 3.9 h: docs/ARCHITECTURE.md, "Presets").
     Quick,
     /// The paper's PushCube and PushT tables (1/2/3 objects) at CPU scale (overnight).
     Cpu,
