@@ -1070,16 +1070,31 @@ fn progress(st: &Stage, dir: &Path, s: &Sizes) -> f64 {
         }
         _ => return 0.0,
     };
-    let done = std::fs::read(&state)
-        .ok()
-        .and_then(|b| serde_json::from_slice::<Value>(&b).ok())
-        .and_then(|v| v[key].as_f64())
-        .unwrap_or(0.0);
+    let done = checkpoint_value(&state, key);
     match &st.job {
         Job::Train { steps, .. } => train_work(done, *steps, s.train_grow),
         _ if s.dlp_epochs > 0 => (done / s.dlp_epochs as f64).clamp(0.0, 1.0),
         _ => 0.0,
     }
+}
+
+/// A number in a checkpoint's JSON state (0 if there is none yet, or it does not parse: the
+/// stage then counts as not begun).
+fn checkpoint_value(state: &Path, key: &str) -> f64 {
+    std::fs::read(state)
+        .ok()
+        .and_then(|b| serde_json::from_slice::<Value>(&b).ok())
+        .and_then(|v| v[key].as_f64())
+        .unwrap_or(0.0)
+}
+
+/// The (step, seconds) of each line of the training log in `dir` (none without one).
+fn logged_points(dir: &Path) -> Vec<(f64, f64)> {
+    let text = std::fs::read_to_string(dir.join("log.jsonl")).unwrap_or_default();
+    text.lines()
+        .filter_map(|l| serde_json::from_str::<Value>(l).ok())
+        .filter_map(|v| Some((v["step"].as_f64()?, v["seconds"].as_f64()?)))
+        .collect()
 }
 
 /// The share of a policy training's windows (its cost) that its first `step` steps take: two
@@ -1100,12 +1115,7 @@ fn train_work(step: f64, steps: usize, grow: Option<usize>) -> f64 {
 /// `seconds` restart at each resume, so an interval across a restart is skipped. `None` without
 /// two such lines.
 fn logged_work(dir: &Path, steps: usize, grow: Option<usize>) -> Option<(f64, f64)> {
-    let text = std::fs::read_to_string(dir.join("log.jsonl")).ok()?;
-    let points: Vec<(f64, f64)> = text
-        .lines()
-        .filter_map(|l| serde_json::from_str::<Value>(l).ok())
-        .filter_map(|v| Some((v["step"].as_f64()?, v["seconds"].as_f64()?)))
-        .collect();
+    let points = logged_points(dir);
     let (mut secs, mut work) = (0.0, 0.0);
     for w in points.windows(2) {
         let ((s0, t0), (s1, t1)) = (w[0], w[1]);
@@ -1124,19 +1134,9 @@ fn logged_work(dir: &Path, steps: usize, grow: Option<usize>) -> Option<(f64, f6
 /// `train` keeps them, so the steps lost to kills and each process's start-up are left out.
 /// (0, 0) without a log.
 fn logged_processes(dir: &Path) -> (f64, u32) {
-    let Ok(text) = std::fs::read_to_string(dir.join("log.jsonl")) else { return (0.0, 0) };
-    let checkpoint = std::fs::read(dir.join(ec_diffusion::train::TRAINER_STATE))
-        .ok()
-        .and_then(|b| serde_json::from_slice::<Value>(&b).ok())
-        .and_then(|v| v["step"].as_f64())
-        .unwrap_or(0.0);
+    let checkpoint = checkpoint_value(&dir.join(ec_diffusion::train::TRAINER_STATE), "step");
     let (mut total, mut runs, mut last) = (0.0, 0, f64::INFINITY);
-    for secs in text
-        .lines()
-        .filter_map(|l| serde_json::from_str::<Value>(l).ok())
-        .filter(|v| v["step"].as_f64().is_some_and(|s| s <= checkpoint))
-        .filter_map(|v| v["seconds"].as_f64())
-    {
+    for (_, secs) in logged_points(dir).into_iter().filter(|&(step, _)| step <= checkpoint) {
         if secs < last {
             runs += 1;
         } else {
