@@ -464,9 +464,7 @@ fn build_plan(s: &Sizes) -> Vec<Stage> {
                 };
                 let steps = s.train_steps.at(n);
                 let batch = s.train_batch.unwrap_or(32);
-                // Windows per run: two micro-batches per step, four after the growth.
-                let grow = s.train_grow.map_or(steps, |g| g.min(steps));
-                let windows = (2 * grow + 4 * (steps - grow)) * batch;
+                let windows = micro_batches(steps as f64, steps, s.train_grow) * batch as f64;
                 let first = match method {
                     Method::Dlp => s.first.as_ref().map(|f| f.at(n)),
                     Method::Gt => None,
@@ -477,7 +475,7 @@ fn build_plan(s: &Sizes) -> Vec<Stage> {
                         label: format!("{}-{}-seed{seed}", method.key(), env_label(c)),
                         config: json!({"data": hash_of(&st, data), "dlp": (method == Method::Dlp).then(|| dlp.map(|d| hash_of(&st, d))), "method": method, "net": format!("{:?}", s.net), "defaults": crate::policy::train_defaults(s.net), "steps": steps, "batch": s.train_batch, "grow": s.train_grow, "first": first, "lr": s.train_lr, "idle_tail": s.idle_tail, "seed": 42 + seed}),
                         resumable: true,
-                        est_secs: windows as f64 * tok * per_tok,
+                        est_secs: windows * tok * per_tok,
                         job: Job::Train {
                             data,
                             dlp: if method == Method::Dlp { dlp } else { None },
@@ -590,11 +588,7 @@ impl StageClock {
     /// The clock of `dir`, validated; `None` if there is none.
     fn load(dir: &Path) -> Result<Option<Self>> {
         let path = dir.join(CLOCK_FILE);
-        let b = match std::fs::read(&path) {
-            Ok(b) => b,
-            Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(None),
-            Err(e) => return Err(e).with_context(|| path.display().to_string()),
-        };
+        let Some(b) = read_if_present(&path)? else { return Ok(None) };
         let c: StageClock = serde_json::from_slice(&b)
             .with_context(|| format!("{}: not a stage clock", path.display()))?;
         if c.format != CLOCK_FORMAT || c.version != CLOCK_VERSION {
@@ -918,7 +912,7 @@ pub fn reproduce(a: ReproduceArgs) -> Result<()> {
     let mut records: Vec<Option<StageRecord>> =
         dirs.iter().map(|d| read_record(d)).collect::<Result<_>>()?;
     let done = |records: &[Option<StageRecord>], i: usize| {
-        records[i].as_ref().is_some_and(|r| r.config == plan[i].config)
+        finished_record(&plan[i], &records[i]).is_some()
     };
     println!("reproduce --preset {name} → {}", out.display());
     // What is left of each stage (a training stage killed part way resumes from its
@@ -964,8 +958,8 @@ pub fn reproduce(a: ReproduceArgs) -> Result<()> {
     let mut finished = Vec::with_capacity(plan.len());
     for (i, st) in plan.iter().enumerate() {
         let dir = &dirs[i];
-        if let Some(r) = records[i].clone().filter(|r| r.config == st.config) {
-            finished.push((r, true));
+        if let Some(r) = finished_record(st, &records[i]) {
+            finished.push((r.clone(), true));
             continue;
         }
         // Re-measured at each stage, so the stages already run correct the estimates.
@@ -1043,15 +1037,26 @@ fn check_envs(plan: &[Stage]) -> Result<()> {
     Ok(())
 }
 
+/// The bytes of `path`; `None` if it does not exist, an error naming it if it cannot be read.
+fn read_if_present(path: &Path) -> Result<Option<Vec<u8>>> {
+    match std::fs::read(path) {
+        Ok(b) => Ok(Some(b)),
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => Ok(None),
+        Err(e) => Err(e).with_context(|| path.display().to_string()),
+    }
+}
+
+/// The record that marks `st` finished: its record, if it was written for `st`'s
+/// configuration.
+fn finished_record<'a>(st: &Stage, rec: &'a Option<StageRecord>) -> Option<&'a StageRecord> {
+    rec.as_ref().filter(|r| r.config == st.config)
+}
+
 /// The record of a finished stage; `None` if the stage has not finished (no record yet). A
 /// record that does not parse is an error naming the file, not a reason to redo the stage.
 fn read_record(dir: &Path) -> Result<Option<StageRecord>> {
     let path = dir.join(STAGE_FILE);
-    let bytes = match std::fs::read(&path) {
-        Ok(b) => b,
-        Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(None),
-        Err(e) => return Err(e).with_context(|| path.display().to_string()),
-    };
+    let Some(bytes) = read_if_present(&path)? else { return Ok(None) };
     let rec = serde_json::from_slice(&bytes).with_context(|| {
         format!("{}: not a stage record (delete it to redo the stage)", path.display())
     })?;
@@ -1097,17 +1102,23 @@ fn logged_points(dir: &Path) -> Vec<(f64, f64)> {
         .collect()
 }
 
-/// The share of a policy training's windows (its cost) that its first `step` steps take: two
-/// micro-batches per step before the batch growth at step `grow`, four after it.
-fn train_work(step: f64, steps: usize, grow: Option<usize>) -> f64 {
+/// The micro-batches of a policy training's first `step` of its `steps` steps: two per step
+/// before the batch growth at step `grow`, four after it.
+fn micro_batches(step: f64, steps: usize, grow: Option<usize>) -> f64 {
     let n = steps as f64;
     let g = grow.map_or(n, |g| (g as f64).min(n));
-    let total = 2.0 * g + 4.0 * (n - g);
+    let s = step.clamp(0.0, n);
+    2.0 * s.min(g) + 4.0 * (s - g).max(0.0)
+}
+
+/// The share of a policy training's windows (its cost) that its first `step` steps take (see
+/// [`micro_batches`]).
+fn train_work(step: f64, steps: usize, grow: Option<usize>) -> f64 {
+    let total = micro_batches(steps as f64, steps, grow);
     if total <= 0.0 {
         return 0.0;
     }
-    let s = step.clamp(0.0, n);
-    (2.0 * s.min(g) + 4.0 * (s - g).max(0.0)) / total
+    micro_batches(step, steps, grow) / total
 }
 
 /// What a policy training's `log.jsonl` in `dir` measured: the seconds between consecutive
@@ -1165,7 +1176,7 @@ impl Calibration {
     ) -> Self {
         let mut c = Calibration::default();
         for (i, st) in plan.iter().enumerate() {
-            let rec = records[i].as_ref().filter(|r| r.config == st.config);
+            let rec = finished_record(st, &records[i]);
             let measured = match &st.job {
                 Job::Train { steps, .. } => logged_work(&dirs[i], *steps, s.train_grow)
                     .map(|(secs, work)| (secs, work * st.est_secs)),
@@ -1197,7 +1208,7 @@ impl Calibration {
         plan.iter()
             .enumerate()
             .map(|(i, st)| {
-                if records[i].as_ref().is_some_and(|r| r.config == st.config) {
+                if finished_record(st, &records[i]).is_some() {
                     0.0
                 } else {
                     st.est_secs * (1.0 - progress(st, &dirs[i], s)) * self.ratio(st.kind)
