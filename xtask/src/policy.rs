@@ -148,6 +148,13 @@ pub struct TrainArgs {
     /// Attention heads in place of the preset's.
     #[arg(long)]
     pub heads: Option<usize>,
+    /// Start from the weights (model and EMA) of this trained policy instead of a fresh
+    /// initialisation, with fresh Adam moments and step 0: fine-tuning, e.g. on all particles of
+    /// a run trained on the first K (the network has no per-particle parameters). The network
+    /// options must give the source's network; the normalisers are this data's. Recorded in
+    /// policy.json; a resumed run must name the same source.
+    #[arg(long)]
+    pub init_from: Option<PathBuf>,
 }
 
 /// `loss.png` from `log.jsonl`: the weighted loss and the first-action loss, log scale.
@@ -297,6 +304,7 @@ pub fn train(a: TrainArgs) -> Result<()> {
         }
         s.save(&a.out)?;
     }
+    let mut init_from = None;
     let mut trainer = if Trainer::saved(&a.out)? {
         // The run must go on with the data it started on: other data has other normalisers
         // (the network's input scale would change mid-run) or other fields.
@@ -323,6 +331,20 @@ pub fn train(a: TrainArgs) -> Result<()> {
                 );
             }
         }
+        if a.out.join(ec_diffusion::policy::POLICY_FILE).exists() {
+            init_from = PolicySpec::load(&a.out)?.parts.init_from;
+            let old = init_from.as_ref().map(|i| i.path.clone());
+            let now = a.init_from.as_ref().map(|p| p.display().to_string());
+            if old != now {
+                bail!(
+                    "{} holds a run started from {}; resuming it with --init-from {} would mix \
+                     two runs (pass the same --init-from, or use another --out)",
+                    a.out.display(),
+                    old.as_deref().unwrap_or("a fresh initialisation"),
+                    now.as_deref().unwrap_or("(none)")
+                );
+            }
+        }
         let mut t = Trainer::load(&a.out, &varmap, &dev)?;
         if !t.cfg.resumable_as(&train_cfg, t.step) {
             bail!(
@@ -342,6 +364,12 @@ pub fn train(a: TrainArgs) -> Result<()> {
         }
         println!("resuming {} at step {}", a.out.display(), t.step);
         t
+    } else if let Some(src) = &a.init_from {
+        let (t, from) = Trainer::warm_start(train_cfg.clone(), src, &varmap, &dev)
+            .with_context(|| format!("--init-from {}", src.display()))?;
+        println!("starting from the weights of {} at step {}", src.display(), from.step);
+        init_from = Some(from);
+        t
     } else {
         Trainer::new(train_cfg.clone(), &varmap)?
     };
@@ -355,6 +383,7 @@ pub fn train(a: TrainArgs) -> Result<()> {
         action_norm: data.action_norm.clone(),
         dataset: a.data.display().to_string(),
         env: ds.meta().env.clone(),
+        init_from,
     });
     // The log keeps only lines up to the checkpoint, so a resumed run's log matches an
     // uninterrupted one.
@@ -763,6 +792,7 @@ mod tests {
             width: None,
             layers: None,
             heads: None,
+            init_from: None,
         }
     }
 

@@ -139,6 +139,10 @@ struct Sizes {
     train_grow: Option<usize>,
     /// `train --first K`: the DLP policy keeps each view's first K particles (`None`: all).
     first: Option<PerCount>,
+    /// Steps of a second policy stage that goes on from the first-K policy on all particles
+    /// (`train --init-from`, four micro-batches per step from the start; the network has no
+    /// per-particle parameters); 0 or `None`: none. Only DLP policies with `first`.
+    finetune_all: Option<PerCount>,
     /// Policy learning rate (`None`: the original's 8e-5) and `--idle-tail` (`None`: every
     /// window). The CPU presets use 6e-4 and 3: on ground-truth PushCube (1 cube) that leaves
     /// the loss plateau at ~11k steps instead of ~14k and reaches 1.00 / 0.98 success at 24k
@@ -173,6 +177,7 @@ fn sizes(p: Preset) -> Sizes {
             train_batch: None,
             train_grow: Some(10),
             first: Some(PerCount(&[12])),
+            finetune_all: Some(PerCount(&[4])),
             train_lr: None,
             idle_tail: None,
             eval_episodes: 4,
@@ -208,6 +213,7 @@ fn sizes(p: Preset) -> Sizes {
             train_batch: Some(16),
             train_grow: Some(6_000),
             first: Some(PerCount(&[12, 16])),
+            finetune_all: None,
             train_lr: Some(6e-4),
             idle_tail: Some(3),
             eval_episodes: 96,
@@ -235,6 +241,7 @@ fn sizes(p: Preset) -> Sizes {
             train_batch: None,
             train_grow: None,
             first: None,
+            finetune_all: None,
             train_lr: Some(6e-4),
             idle_tail: Some(3),
             eval_episodes: 96,
@@ -262,6 +269,7 @@ fn sizes(p: Preset) -> Sizes {
             train_batch: None,
             train_grow: None,
             first: None,
+            finetune_all: None,
             train_lr: None,
             idle_tail: None,
             eval_episodes: 96,
@@ -331,9 +339,14 @@ enum Job {
         data: usize,
         dlp: Option<usize>,
         method: Method,
-        seed: usize,
+        /// `train --seed`.
+        train_seed: u64,
         steps: usize,
+        /// `train --grow-batch-from`: four micro-batches per step from this step on.
+        grow: Option<usize>,
         first: Option<usize>,
+        /// The policy stage whose weights this one starts from (`train --init-from`).
+        init_from: Option<usize>,
     },
     Eval {
         policy: usize,
@@ -465,6 +478,11 @@ fn build_plan(s: &Sizes) -> Vec<Stage> {
                 let steps = s.train_steps.at(n);
                 let batch = s.train_batch.unwrap_or(32);
                 let windows = micro_batches(steps as f64, steps, s.train_grow) * batch as f64;
+                let per_tok_all = tokens(method, c, &Sizes { first: None, ..s.clone() }) * per_tok;
+                let finetune = match (method, s.finetune_all.as_ref().map(|f| f.at(n))) {
+                    (Method::Dlp, Some(f)) if f > 0 && s.first.is_some() => Some(f),
+                    _ => None,
+                };
                 let first = match method {
                     Method::Dlp => s.first.as_ref().map(|f| f.at(n)),
                     Method::Gt => None,
@@ -480,12 +498,38 @@ fn build_plan(s: &Sizes) -> Vec<Stage> {
                             data,
                             dlp: if method == Method::Dlp { dlp } else { None },
                             method,
-                            seed,
+                            train_seed: 42 + seed as u64,
                             steps,
+                            grow: s.train_grow,
                             first,
+                            init_from: None,
                         },
                     });
-                    let policy = st.len() - 1;
+                    let mut policy = st.len() - 1;
+                    if let Some(ft) = finetune {
+                        // The seed after the first stage's: another stream of batches.
+                        let train_seed = 43 + seed as u64;
+                        st.push(Stage {
+                            kind: "policy",
+                            label: format!("{}-{}-seed{seed}-all", method.key(), env_label(c)),
+                            config: json!({"from": hash_of(&st, policy), "data": hash_of(&st, data), "dlp": dlp.map(|d| hash_of(&st, d)), "steps": ft, "batch": s.train_batch, "grow": 0, "lr": s.train_lr, "idle_tail": s.idle_tail, "seed": train_seed}),
+                            resumable: true,
+                            est_secs: micro_batches(ft as f64, ft, Some(0))
+                                * batch as f64
+                                * per_tok_all,
+                            job: Job::Train {
+                                data,
+                                dlp,
+                                method,
+                                train_seed,
+                                steps: ft,
+                                grow: Some(0),
+                                first: None,
+                                init_from: Some(policy),
+                            },
+                        });
+                        policy = st.len() - 1;
+                    }
                     let sampler_steps = s.ddim.unwrap_or(5) as f64;
                     let render = if method == Method::Dlp { 2.0 } else { 1.0 };
                     st.push(Stage {
@@ -798,7 +842,7 @@ fn run_job(st: &Stage, dir: &Path, dirs: &[PathBuf], s: &Sizes) -> Result<Value>
             crate::dlp::encode(verb_args("encode", &argv)?)?;
             Ok(json!({"command": command("encode", &argv)}))
         }
-        Job::Train { data, dlp, method, seed, steps, first } => {
+        Job::Train { data, dlp, method, train_seed, steps, grow, first, init_from, .. } => {
             let mut argv = strs(&[
                 "--data",
                 &dirs[*data].display().to_string(),
@@ -815,7 +859,7 @@ fn run_job(st: &Stage, dir: &Path, dirs: &[PathBuf], s: &Sizes) -> Result<Value>
                 "--log-every",
                 &(steps / 100).clamp(1, 100).to_string(),
                 "--seed",
-                &(42 + *seed as u64).to_string(),
+                &train_seed.to_string(),
             ]);
             if let Some(b) = s.train_batch {
                 argv.extend(strs(&["--batch", &b.to_string()]));
@@ -823,8 +867,11 @@ fn run_job(st: &Stage, dir: &Path, dirs: &[PathBuf], s: &Sizes) -> Result<Value>
             if let Some(k) = first {
                 argv.extend(strs(&["--first", &k.to_string()]));
             }
-            if let Some(g) = s.train_grow {
+            if let Some(g) = grow {
                 argv.extend(strs(&["--grow-batch-from", &g.to_string()]));
+            }
+            if let Some(p) = init_from {
+                argv.extend(strs(&["--init-from", &dirs[*p].display().to_string()]));
             }
             if let Some(d) = dlp {
                 argv.extend(strs(&["--dlp", &dirs[*d].join("last").display().to_string()]));
@@ -917,7 +964,7 @@ pub fn reproduce(a: ReproduceArgs) -> Result<()> {
     println!("reproduce --preset {name} → {}", out.display());
     // What is left of each stage (a training stage killed part way resumes from its
     // checkpoint), at the rates this run has measured so far.
-    let calib = Calibration::measure(&plan, &dirs, &records, &s);
+    let calib = Calibration::measure(&plan, &dirs, &records);
     let left_of = calib.left(&plan, &dirs, &records, &s);
     let total_est: f64 = left_of.iter().sum();
     println!("{} stages, estimated {} left on 2 cores:", plan.len(), fmt_secs(total_est));
@@ -963,7 +1010,7 @@ pub fn reproduce(a: ReproduceArgs) -> Result<()> {
             continue;
         }
         // Re-measured at each stage, so the stages already run correct the estimates.
-        let calib = Calibration::measure(&plan, &dirs, &records, &s);
+        let calib = Calibration::measure(&plan, &dirs, &records);
         let left_of = calib.left(&plan, &dirs, &records, &s);
         let (est_left, left) = (left_of[i], left_of.iter().sum::<f64>());
         println!(
@@ -1077,7 +1124,7 @@ fn progress(st: &Stage, dir: &Path, s: &Sizes) -> f64 {
     };
     let done = checkpoint_value(&state, key);
     match &st.job {
-        Job::Train { steps, .. } => train_work(done, *steps, s.train_grow),
+        Job::Train { steps, grow, .. } => train_work(done, *steps, *grow),
         _ if s.dlp_epochs > 0 => (done / s.dlp_epochs as f64).clamp(0.0, 1.0),
         _ => 0.0,
     }
@@ -1168,17 +1215,12 @@ fn logged_processes(dir: &Path) -> (f64, u32) {
 struct Calibration(std::collections::BTreeMap<&'static str, (f64, f64)>);
 
 impl Calibration {
-    fn measure(
-        plan: &[Stage],
-        dirs: &[PathBuf],
-        records: &[Option<StageRecord>],
-        s: &Sizes,
-    ) -> Self {
+    fn measure(plan: &[Stage], dirs: &[PathBuf], records: &[Option<StageRecord>]) -> Self {
         let mut c = Calibration::default();
         for (i, st) in plan.iter().enumerate() {
             let rec = finished_record(st, &records[i]);
             let measured = match &st.job {
-                Job::Train { steps, .. } => logged_work(&dirs[i], *steps, s.train_grow)
+                Job::Train { steps, grow, .. } => logged_work(&dirs[i], *steps, *grow)
                     .map(|(secs, work)| (secs, work * st.est_secs)),
                 _ => None,
             }
@@ -1488,6 +1530,40 @@ mod tests {
     }
 
     #[test]
+    fn a_finetune_stage_goes_on_from_the_first_k_policy_on_all_particles() {
+        let s = sizes(Preset::Smoke);
+        let plan = build_plan(&s);
+        let at = |label: &str| plan.iter().position(|st| st.label == label).expect(label);
+        let (base, all) = (at("dlp-push-cube-1-seed0"), at("dlp-push-cube-1-seed0-all"));
+        assert_eq!(all, base + 1);
+        let Job::Train { init_from, first, grow, steps, train_seed, .. } = plan[all].job else {
+            panic!("a training stage")
+        };
+        assert_eq!((init_from, first, grow, steps, train_seed), (Some(base), None, Some(0), 4, 43));
+        assert!(matches!(plan[base].job, Job::Train { init_from: None, first: Some(12), .. }));
+        // The evaluation takes the fine-tuned policy; ground truth has no second stage.
+        let evals: Vec<usize> = plan
+            .iter()
+            .filter_map(|st| match st.job {
+                Job::Eval { policy, method: Method::Dlp, .. } => Some(policy),
+                _ => None,
+            })
+            .collect();
+        assert!(evals.contains(&all) && !evals.contains(&base), "{evals:?}");
+        assert!(!plan.iter().any(|st| st.label.starts_with("gt-") && st.label.ends_with("-all")));
+        // Its directory depends on the stage it starts from.
+        let mut other = s.clone();
+        other.train_steps = PerCount(&[21]);
+        let plan2 = build_plan(&other);
+        assert_ne!(plan[all].hash(), plan2[all].hash());
+        // Without it the policies are as before.
+        let none = Sizes { finetune_all: None, ..s.clone() };
+        let plan3 = build_plan(&none);
+        assert_eq!(plan3.len(), plan.len() - 2, "one fine-tune per task");
+        assert_eq!(plan3[base].hash(), plan[base].hash());
+    }
+
+    #[test]
     fn paper_numbers_are_found() {
         let p: Value = serde_json::from_str(PAPER_RESULTS).expect("json");
         assert_eq!(paper_cell(&p, Method::Dlp, Task::PushCube, 1), Some((0.948, 0.015)));
@@ -1541,7 +1617,7 @@ mod tests {
         let plan = build_plan(&s);
         let dirs: Vec<PathBuf> = plan.iter().map(|st| st.dir(tmp.path())).collect();
         let mut records: Vec<Option<StageRecord>> = vec![None; plan.len()];
-        let no_data = Calibration::measure(&plan, &dirs, &records, &s);
+        let no_data = Calibration::measure(&plan, &dirs, &records);
         assert!(no_data.0.is_empty());
         assert_eq!(no_data.left(&plan, &dirs, &records, &s)[0], plan[0].est_secs);
         // The DLP stage finished in a quarter of its estimate, in one invocation.
@@ -1567,7 +1643,7 @@ mod tests {
             .join("\n");
         std::fs::write(dirs[p].join("log.jsonl"), log).expect("write");
         std::fs::write(dirs[p].join("trainer.json"), br#"{"step": 8000}"#).expect("write");
-        let c = Calibration::measure(&plan, &dirs, &records, &s);
+        let c = Calibration::measure(&plan, &dirs, &records);
         let Job::Train { steps, .. } = plan[p].job else { unreachable!() };
         let est = plan[p].est_secs / (2.0 * 6000.0 + 4.0 * (steps as f64 - 6000.0));
         assert!((c.ratio("policy") - 400.0 / (est * (2.0 * 1000.0 + 4.0 * 1000.0))).abs() < 1e-9);
@@ -1582,7 +1658,7 @@ mod tests {
         assert!((left[p2] - plan[p2].est_secs * c.ratio("policy")).abs() < 1e-6);
         // A resumed record counts only its last invocation: it does not measure.
         records[d] = Some(record(1.0, true));
-        let c = Calibration::measure(&plan, &dirs, &records, &s);
+        let c = Calibration::measure(&plan, &dirs, &records);
         assert_eq!(c.ratio("dlp"), 1.0);
         assert!(c.describe().starts_with("policy "), "{}", c.describe());
     }

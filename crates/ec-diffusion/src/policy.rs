@@ -7,7 +7,7 @@
 
 use crate::diffusion::{Diffusion, DiffusionConfig};
 use crate::normalizer::LimitsNormalizer;
-use crate::train::{TRAINER_TENSORS, TrainConfig};
+use crate::train::{InitFrom, TRAINER_TENSORS, TrainConfig};
 use crate::windows::{WindowFields, Windows};
 use candle_core::{DType, Device, Result, Tensor};
 use candle_nn::VarBuilder;
@@ -110,6 +110,9 @@ pub struct PolicySpecParts {
     /// The dataset the policy was trained on and its environment config, for the record.
     pub dataset: String,
     pub env: serde_json::Value,
+    /// The checkpoint the run's weights started from, if it was warm-started.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub init_from: Option<InitFrom>,
 }
 
 /// A loaded policy.
@@ -311,6 +314,7 @@ mod tests {
             action_norm: data.action_norm.clone(),
             dataset: "test".into(),
             env: serde_json::Value::Null,
+            init_from: None,
         });
         spec.save(&dir).expect("spec");
         let p = Policy::load(&dir, &Device::Cpu).expect("load");

@@ -379,6 +379,81 @@ impl Trainer {
     }
 }
 
+/// Where a warm-started run took its first weights from: another run's checkpoint
+/// ([`Trainer::warm_start`]), recorded in the new policy.
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+pub struct InitFrom {
+    /// The source policy directory, as given.
+    pub path: String,
+    /// The source checkpoint's step.
+    pub step: usize,
+}
+
+impl Trainer {
+    /// A fresh trainer (step 0, fresh Adam moments, the data RNG of `cfg.seed`) whose model and
+    /// EMA weights are those of the checkpoint in `dir`: fine-tuning a trained policy on other
+    /// data or on another number of particles (the network has no per-particle parameters, so
+    /// its weights fit any count). Every parameter of `varmap` must be in the checkpoint with
+    /// the same shape, and the checkpoint must hold no other; errors name the file and the
+    /// parameter.
+    pub fn warm_start(
+        cfg: TrainConfig,
+        dir: &Path,
+        varmap: &VarMap,
+        dev: &Device,
+    ) -> Result<(Self, InitFrom)> {
+        let (tp, sp) = (dir.join(TRAINER_TENSORS), dir.join(TRAINER_STATE));
+        ec_kernels::checkpoint::settle(&tp, &sp)?;
+        let tensors = candle_core::safetensors::load(&tp, dev)
+            .map_err(|e| candle_core::Error::msg(format!("{}: {e}", tp.display())))?;
+        let step = match ec_kernels::checkpoint::step_of(&tensors) {
+            Some(Ok(s)) => s,
+            Some(Err(e)) => candle_core::bail!("{}: {e}", tp.display()),
+            None => candle_core::bail!(
+                "{}: no step tensor, so not a trainer checkpoint of this version",
+                tp.display()
+            ),
+        };
+        let mut t = Self::new(cfg, varmap)?;
+        for k in 0..t.names.len() {
+            let name = &t.names[k];
+            for (prefix, is_model) in [("model", true), ("ema", false)] {
+                let key = format!("{prefix}.{name}");
+                let w = tensors.get(&key).ok_or_else(|| {
+                    candle_core::Error::msg(format!(
+                        "{}: missing tensor '{key}': the source network differs from this one",
+                        tp.display()
+                    ))
+                })?;
+                if w.shape() != t.vars[k].shape() {
+                    candle_core::bail!(
+                        "{}: '{key}' has shape {:?}, this network's {:?}: the source network differs",
+                        tp.display(),
+                        w.shape(),
+                        t.vars[k].shape()
+                    );
+                }
+                if is_model {
+                    t.vars[k].set(w)?;
+                } else {
+                    t.ema[k] = w.copy()?;
+                }
+            }
+        }
+        let extra = tensors
+            .keys()
+            .filter_map(|k| k.strip_prefix("model."))
+            .find(|n| t.names.binary_search_by(|m| m.as_str().cmp(n)).is_err());
+        if let Some(n) = extra {
+            candle_core::bail!(
+                "{}: parameter '{n}' is not in this network: the source network differs",
+                tp.display()
+            );
+        }
+        Ok((t, InitFrom { path: dir.display().to_string(), step }))
+    }
+}
+
 pub use ec_kernels::checkpoint::step_of;
 
 /// File names of a trainer checkpoint.
@@ -641,6 +716,49 @@ mod tests {
         assert_ne!(full[4..], plain[4..], "the growth changes the run");
         // Four plain steps, then resumed with the growth.
         assert_eq!(full, s.resumed_as(4, grown, 4));
+    }
+
+    #[test]
+    fn a_warm_start_takes_the_weights_on_another_particle_count_and_nothing_else() {
+        let s = setup();
+        let dev = Device::Cpu;
+        let (vm, net) = model(&s.net_cfg, 3);
+        let mut t = Trainer::new(small_cfg(), &vm).expect("trainer");
+        s.losses(&mut t, &net, 6);
+        let dir = tempfile::tempdir().expect("tmp");
+        t.save(dir.path()).expect("save");
+        // More entities per view: the same parameters (none is per particle).
+        let wider = Config { entities_per_view: 5, ..s.net_cfg.clone() };
+        let (vm2, _net2) = model(&wider, 99);
+        let cfg = TrainConfig { seed: 8, ..small_cfg() };
+        let (w, from) = Trainer::warm_start(cfg.clone(), dir.path(), &vm2, &dev).expect("warm");
+        assert_eq!((w.step, w.adam.t, from.step), (0, 0, 6));
+        assert_eq!(from.path, dir.path().display().to_string());
+        let flat = |t: &Tensor| t.flatten_all().and_then(|t| t.to_vec1::<f32>()).expect("f32");
+        for (k, name) in w.names.iter().enumerate() {
+            assert_eq!(flat(w.vars[k].as_tensor()), flat(t.vars[k].as_tensor()), "model {name}");
+            assert_eq!(flat(&w.ema[k]), flat(&t.ema[k]), "ema {name}");
+            assert!(flat(&w.adam.m[k]).iter().all(|&x| x == 0.0), "fresh Adam moments");
+        }
+        assert_ne!(flat(&w.ema[0]), flat(w.vars[0].as_tensor()), "the EMA is the source's own");
+        let fresh = Trainer::new(cfg, &vm2).expect("fresh");
+        assert_eq!(w.rng.get_word_pos(), fresh.rng.get_word_pos(), "the new run's data RNG");
+        // Another network is refused, naming the file and the parameter.
+        let narrow = Config { width: 16, hidden: 16, ..s.net_cfg.clone() };
+        let (vm3, _) = model(&narrow, 1);
+        let e = Trainer::warm_start(small_cfg(), dir.path(), &vm3, &dev).err().expect("refused");
+        assert!(
+            e.to_string().contains("trainer.safetensors") && e.to_string().contains("shape"),
+            "{e}"
+        );
+        let deeper = Config { layers: 3, ..s.net_cfg.clone() };
+        let (vm4, _) = model(&deeper, 1);
+        let e = Trainer::warm_start(small_cfg(), dir.path(), &vm4, &dev).err().expect("refused");
+        assert!(e.to_string().contains("missing tensor"), "{e}");
+        let shallow = Config { layers: 1, ..s.net_cfg.clone() };
+        let (vm5, _) = model(&shallow, 1);
+        let e = Trainer::warm_start(small_cfg(), dir.path(), &vm5, &dev).err().expect("refused");
+        assert!(e.to_string().contains("is not in this network"), "{e}");
     }
 
     #[test]
