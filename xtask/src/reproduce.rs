@@ -192,7 +192,11 @@ fn sizes(p: Preset) -> Sizes {
         // windows per step from step 6,000, 28,000 steps (on 1-cube ground truth: 0.979 / 0.958;
         // at 20,000 steps only 0.906 / 0.875, and from pixels 0.82–0.84 with growth from 12,000).
         // 1 cube from pixels on 500 demonstrations gave 0.865 / 0.823 at 26,000 steps, on 2,000
-        // 0.927 / 0.833 ("Thirteenth session"), so both counts get 2,000.
+        // 0.927 / 0.833 ("Thirteenth session"), so both counts get 2,000. That 1-cube policy
+        // gave 0.823 / 0.833 here, 0.833 / 0.802 after 4,000 more steps, and 0.875 / 0.917 after
+        // 4,000 steps on all 24 particles from it instead (0.885 / 0.927 at 5,500; ground truth
+        // on the same demonstrations: 1.000 / 1.000), so each policy goes on for 8,000 steps on
+        // all particles ("Seventeenth session").
         Preset::Quick => Sizes {
             tasks: vec![Task::PushCube],
             objects: vec![1, 2],
@@ -213,7 +217,7 @@ fn sizes(p: Preset) -> Sizes {
             train_batch: Some(16),
             train_grow: Some(6_000),
             first: Some(PerCount(&[12, 16])),
-            finetune_all: None,
+            finetune_all: Some(PerCount(&[8_000])),
             train_lr: Some(6e-4),
             idle_tail: Some(3),
             eval_episodes: 96,
@@ -1518,7 +1522,7 @@ mod tests {
         // Sizes by object count: the last entry holds for more objects.
         let first = q.first.as_ref().expect("quick keeps the first particles");
         assert_eq!((first.at(1), first.at(2), first.at(6)), (12, 16, 16));
-        // The quick plan trains each count on its own K.
+        // The quick plan trains each count on its own K, then goes on on all particles.
         let firsts: Vec<Option<usize>> = build_plan(&q)
             .iter()
             .filter_map(|st| match st.job {
@@ -1526,7 +1530,7 @@ mod tests {
                 _ => None,
             })
             .collect();
-        assert_eq!(firsts, vec![Some(12), Some(16)]);
+        assert_eq!(firsts, vec![Some(12), None, Some(16), None]);
     }
 
     #[test]
