@@ -330,9 +330,8 @@ pub fn train(a: TrainArgs) -> Result<()> {
                     differ.join(" and ")
                 );
             }
-        }
-        if a.out.join(ec_diffusion::policy::POLICY_FILE).exists() {
-            init_from = PolicySpec::load(&a.out)?.parts.init_from;
+            // ... and from the weights it started from.
+            init_from = old.parts.init_from;
             let old = init_from.as_ref().map(|i| i.path.clone());
             let now = a.init_from.as_ref().map(|p| p.display().to_string());
             if old != now {
@@ -828,6 +827,15 @@ mod tests {
                 .collect()
         };
         assert_eq!(log(&a), log(&b), "a resumed run logs the same losses");
+        // A run started from `a`'s weights records them, and resumes only from the same source.
+        let c = tmp.path().join("c");
+        train(TrainArgs { init_from: Some(a.clone()), ..train_args(&data, &c, 2) }).expect("warm");
+        let from = PolicySpec::load(&c).expect("spec").parts.init_from.clone().expect("recorded");
+        assert_eq!((from.path, from.step), (a.display().to_string(), 4));
+        train(TrainArgs { init_from: Some(a.clone()), ..train_args(&data, &c, 3) }).expect("on");
+        assert!(PolicySpec::load(&c).expect("spec").parts.init_from.is_some(), "kept on resume");
+        let e = train(train_args(&data, &c, 4)).err().map(|e| e.to_string()).unwrap_or_default();
+        assert!(e.contains("started from") && e.contains("--init-from"), "{e}");
         // Demonstrations of other seeds: held out, and no data to resume the run on.
         let other = tmp.path().join("other");
         rollout::collect_dataset(

@@ -482,7 +482,9 @@ fn build_plan(s: &Sizes) -> Vec<Stage> {
                 let steps = s.train_steps.at(n);
                 let batch = s.train_batch.unwrap_or(32);
                 let windows = micro_batches(steps as f64, steps, s.train_grow) * batch as f64;
-                let per_tok_all = tokens(method, c, &Sizes { first: None, ..s.clone() }) * per_tok;
+                // Seconds per window of a fine-tune on all particles.
+                let per_window_all =
+                    tokens(method, c, &Sizes { first: None, ..s.clone() }) * per_tok;
                 let finetune = match (method, s.finetune_all.as_ref().map(|f| f.at(n))) {
                     (Method::Dlp, Some(f)) if f > 0 && s.first.is_some() => Some(f),
                     _ => None,
@@ -520,7 +522,7 @@ fn build_plan(s: &Sizes) -> Vec<Stage> {
                             resumable: true,
                             est_secs: micro_batches(ft as f64, ft, Some(0))
                                 * batch as f64
-                                * per_tok_all,
+                                * per_window_all,
                             job: Job::Train {
                                 data,
                                 dlp,
@@ -846,7 +848,7 @@ fn run_job(st: &Stage, dir: &Path, dirs: &[PathBuf], s: &Sizes) -> Result<Value>
             crate::dlp::encode(verb_args("encode", &argv)?)?;
             Ok(json!({"command": command("encode", &argv)}))
         }
-        Job::Train { data, dlp, method, train_seed, steps, grow, first, init_from, .. } => {
+        Job::Train { data, dlp, method, train_seed, steps, grow, first, init_from } => {
             let mut argv = strs(&[
                 "--data",
                 &dirs[*data].display().to_string(),
