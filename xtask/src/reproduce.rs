@@ -482,9 +482,6 @@ fn build_plan(s: &Sizes) -> Vec<Stage> {
                 let steps = s.train_steps.at(n);
                 let batch = s.train_batch.unwrap_or(32);
                 let windows = micro_batches(steps as f64, steps, s.train_grow) * batch as f64;
-                // Seconds per window of a fine-tune on all particles.
-                let per_window_all =
-                    tokens(method, c, &Sizes { first: None, ..s.clone() }) * per_tok;
                 let finetune = match (method, s.finetune_all.as_ref().map(|f| f.at(n))) {
                     (Method::Dlp, Some(f)) if f > 0 && s.first.is_some() => Some(f),
                     _ => None,
@@ -513,6 +510,9 @@ fn build_plan(s: &Sizes) -> Vec<Stage> {
                     });
                     let mut policy = st.len() - 1;
                     if let Some(ft) = finetune {
+                        // Seconds per window on all particles.
+                        let per_window_all =
+                            tokens(method, c, &Sizes { first: None, ..s.clone() }) * per_tok;
                         // The seed after the first stage's: another stream of batches.
                         let train_seed = 43 + seed as u64;
                         st.push(Stage {

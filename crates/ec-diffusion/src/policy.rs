@@ -129,8 +129,7 @@ pub struct Policy {
 /// for checkpoints that predate the step tensor). Errors name the file.
 pub fn load_ema(dir: &Path, dev: &Device) -> Result<(HashMap<String, Tensor>, Option<usize>)> {
     let tp = dir.join(TRAINER_TENSORS);
-    let all = candle_core::safetensors::load(&tp, dev)
-        .map_err(|e| candle_core::Error::msg(format!("{}: {e}", tp.display())))?;
+    let all = crate::train::read_tensors(&tp, dev)?;
     let step = crate::train::step_of(&all)
         .transpose()
         .map_err(|e| candle_core::Error::msg(format!("{}: {e}", tp.display())))?;

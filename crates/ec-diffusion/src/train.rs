@@ -334,30 +334,17 @@ impl Trainer {
             );
         }
         let tp = dir.join(TRAINER_TENSORS);
-        let tensors = candle_core::safetensors::load(&tp, dev)
-            .map_err(|e| candle_core::Error::msg(format!("{}: {e}", tp.display())))?;
+        let tensors = read_tensors(&tp, dev)?;
         ec_kernels::checkpoint::check_not_torn(&tensors, &tp, &sp, state.step)?;
         let mut t = Self::new(state.train.clone(), varmap)?;
-        let get = |key: String| {
-            tensors.get(&key).cloned().ok_or_else(|| {
-                candle_core::Error::msg(format!("{}: missing tensor '{key}'", tp.display()))
-            })
-        };
         for k in 0..t.names.len() {
             let name = &t.names[k];
-            let model = get(format!("model.{name}"))?;
-            if model.shape() != t.vars[k].shape() {
-                candle_core::bail!(
-                    "{}: '{name}' has shape {:?}, the model {:?}",
-                    tp.display(),
-                    model.shape(),
-                    t.vars[k].shape()
-                );
-            }
+            let model =
+                tensor(&tensors, &tp, &format!("model.{name}"), Some(t.vars[k].shape()), "")?;
             t.vars[k].set(&model)?;
-            t.ema[k] = get(format!("ema.{name}"))?;
-            t.adam.m[k] = get(format!("adam_m.{name}"))?;
-            t.adam.v[k] = get(format!("adam_v.{name}"))?;
+            t.ema[k] = tensor(&tensors, &tp, &format!("ema.{name}"), None, "")?;
+            t.adam.m[k] = tensor(&tensors, &tp, &format!("adam_m.{name}"), None, "")?;
+            t.adam.v[k] = tensor(&tensors, &tp, &format!("adam_v.{name}"), None, "")?;
         }
         let mut seed = [0u8; 32];
         if state.rng_seed.len() != 64 {
@@ -404,8 +391,7 @@ impl Trainer {
     ) -> Result<(Self, InitFrom)> {
         let (tp, sp) = (dir.join(TRAINER_TENSORS), dir.join(TRAINER_STATE));
         ec_kernels::checkpoint::settle(&tp, &sp)?;
-        let tensors = candle_core::safetensors::load(&tp, dev)
-            .map_err(|e| candle_core::Error::msg(format!("{}: {e}", tp.display())))?;
+        let tensors = read_tensors(&tp, dev)?;
         let step = match ec_kernels::checkpoint::step_of(&tensors) {
             Some(Ok(s)) => s,
             Some(Err(e)) => candle_core::bail!("{}: {e}", tp.display()),
@@ -415,43 +401,51 @@ impl Trainer {
             ),
         };
         let mut t = Self::new(cfg, varmap)?;
+        const DIFFERS: &str = ": the source network differs from this one";
         for k in 0..t.names.len() {
-            let name = &t.names[k];
-            for (prefix, is_model) in [("model", true), ("ema", false)] {
-                let key = format!("{prefix}.{name}");
-                let w = tensors.get(&key).ok_or_else(|| {
-                    candle_core::Error::msg(format!(
-                        "{}: missing tensor '{key}': the source network differs from this one",
-                        tp.display()
-                    ))
-                })?;
-                if w.shape() != t.vars[k].shape() {
-                    candle_core::bail!(
-                        "{}: '{key}' has shape {:?}, this network's {:?}: the source network differs",
-                        tp.display(),
-                        w.shape(),
-                        t.vars[k].shape()
-                    );
-                }
-                if is_model {
-                    t.vars[k].set(w)?;
-                } else {
-                    t.ema[k] = w.copy()?;
-                }
-            }
+            let (name, shape) = (&t.names[k], Some(t.vars[k].shape()));
+            t.vars[k].set(&tensor(&tensors, &tp, &format!("model.{name}"), shape, DIFFERS)?)?;
+            t.ema[k] = tensor(&tensors, &tp, &format!("ema.{name}"), shape, DIFFERS)?.copy()?;
         }
         let extra = tensors
             .keys()
             .filter_map(|k| k.strip_prefix("model."))
             .find(|n| t.names.binary_search_by(|m| m.as_str().cmp(n)).is_err());
         if let Some(n) = extra {
-            candle_core::bail!(
-                "{}: parameter '{n}' is not in this network: the source network differs",
-                tp.display()
-            );
+            candle_core::bail!("{}: parameter '{n}' is not in this network{DIFFERS}", tp.display());
         }
         Ok((t, InitFrom { path: dir.display().to_string(), step }))
     }
+}
+
+/// Every tensor of the checkpoint file `tp`; errors name the file.
+pub(crate) fn read_tensors(tp: &Path, dev: &Device) -> Result<HashMap<String, Tensor>> {
+    candle_core::safetensors::load(tp, dev)
+        .map_err(|e| candle_core::Error::msg(format!("{}: {e}", tp.display())))
+}
+
+/// Tensor `key` of `tensors` (read from `tp`), of `shape` if one is given; errors name the file
+/// and the tensor, followed by `why`.
+fn tensor(
+    tensors: &HashMap<String, Tensor>,
+    tp: &Path,
+    key: &str,
+    shape: Option<&candle_core::Shape>,
+    why: &str,
+) -> Result<Tensor> {
+    let t = tensors.get(key).ok_or_else(|| {
+        candle_core::Error::msg(format!("{}: missing tensor '{key}'{why}", tp.display()))
+    })?;
+    if let Some(shape) = shape
+        && t.shape() != shape
+    {
+        candle_core::bail!(
+            "{}: '{key}' has shape {:?}, the model {shape:?}{why}",
+            tp.display(),
+            t.shape()
+        );
+    }
+    Ok(t.clone())
 }
 
 pub use ec_kernels::checkpoint::step_of;
