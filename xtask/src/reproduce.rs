@@ -43,7 +43,8 @@ pub enum Preset {
     Smoke,
     /// PushCube 1 and 2 cubes from pixels with the settings measured to work on a 2-core CPU
     /// (default; several hours there, resumable: `--dry-run` estimates them; on the AVX-512
-    /// host the 1-cube half took 3.9 h: docs/ARCHITECTURE.md, "Presets").
+    /// host the 1-cube half, with its fine-tune on all particles, took 5.6 h:
+    /// docs/ARCHITECTURE.md, "Presets").
     Quick,
     /// The paper's PushCube and PushT tables (1/2/3 objects) at CPU scale (overnight).
     Cpu,
