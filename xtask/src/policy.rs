@@ -332,14 +332,14 @@ pub fn train(a: TrainArgs) -> Result<()> {
             }
             // ... and from the weights it started from.
             init_from = old.parts.init_from;
-            let old = init_from.as_ref().map(|i| i.path.clone());
+            let started = init_from.as_ref().map(|i| i.path.clone());
             let now = a.init_from.as_ref().map(|p| p.display().to_string());
-            if old != now {
+            if started != now {
                 bail!(
                     "{} holds a run started from {}; resuming it with --init-from {} would mix \
                      two runs (pass the same --init-from, or use another --out)",
                     a.out.display(),
-                    old.as_deref().unwrap_or("a fresh initialisation"),
+                    started.as_deref().unwrap_or("a fresh initialisation"),
                     now.as_deref().unwrap_or("(none)")
                 );
             }
