@@ -405,7 +405,8 @@ impl Trainer {
         for k in 0..t.names.len() {
             let (name, shape) = (&t.names[k], Some(t.vars[k].shape()));
             t.vars[k].set(&tensor(&tensors, &tp, &format!("model.{name}"), shape, DIFFERS)?)?;
-            t.ema[k] = tensor(&tensors, &tp, &format!("ema.{name}"), shape, DIFFERS)?.copy()?;
+            // As in `load`: no copy, since an EMA update makes a new tensor, never writes one.
+            t.ema[k] = tensor(&tensors, &tp, &format!("ema.{name}"), shape, DIFFERS)?;
         }
         let extra = tensors
             .keys()
