@@ -12,6 +12,7 @@ use candle_core::{Device, Result, Tensor, Var};
 use candle_nn::VarMap;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
+use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 use std::collections::HashMap;
 use std::path::Path;
@@ -198,10 +199,11 @@ impl Trainer {
         dev: &Device,
     ) -> Result<StepLog> {
         let (h, d) = (data.horizon, data.transition_dim());
-        let mut grads: Vec<Option<Tensor>> = vec![None; self.vars.len()];
-        let (mut loss_sum, mut a0_sum) = (0f32, 0f32);
-        let mut buf = Vec::new();
         let acc = self.cfg.accumulate_at(self.step);
+        // Every micro-batch's windows, steps and noise, drawn in the order one micro-batch after
+        // another would draw them, so the run's random stream does not depend on what follows.
+        let mut buf = Vec::new();
+        let mut draws = Vec::with_capacity(acc);
         for _ in 0..acc {
             let mut x0 = Vec::with_capacity(self.cfg.batch * h * d);
             for _ in 0..self.cfg.batch {
@@ -212,8 +214,28 @@ impl Trainer {
             let x0 = Tensor::from_vec(x0, (self.cfg.batch, h, d), dev)?;
             let t = diffusion.random_steps(self.cfg.batch, &mut self.rng);
             let noise = Diffusion::noise_like(&x0, &mut self.rng)?;
-            let l = diffusion.loss(net, &x0, &t, &noise)?;
-            let lv = l.loss.to_scalar::<f32>()?;
+            draws.push((x0, t, noise));
+        }
+        // The micro-batches' forward and backward passes run side by side, one per pool thread:
+        // at the CPU sizes one pass keeps two cores only ~1.1× as busy as one (its parallel
+        // regions are short), two passes nearly 2×. Each pass computes what it computed alone,
+        // and the gradients are summed in micro-batch order below, so the step is the same.
+        let vars = &self.vars;
+        let passes = draws
+            .into_par_iter()
+            .map(|(x0, t, noise)| {
+                let l = diffusion.loss(net, &x0, &t, &noise)?;
+                let lv = l.loss.to_scalar::<f32>()?;
+                let a0 = l.a0_loss.to_scalar::<f32>()?;
+                let g = (l.loss / acc as f64)?.backward()?;
+                let g: Vec<Option<Tensor>> =
+                    vars.iter().map(|v| g.get(v.as_tensor()).cloned()).collect();
+                Ok((lv, a0, g))
+            })
+            .collect::<Result<Vec<_>>>()?;
+        let mut grads: Vec<Option<Tensor>> = vec![None; self.vars.len()];
+        let (mut loss_sum, mut a0_sum) = (0f32, 0f32);
+        for (lv, a0, g) in passes {
             if !lv.is_finite() {
                 candle_core::bail!(
                     "non-finite loss {lv} at step {}: stopping; the last checkpoint is intact",
@@ -221,13 +243,12 @@ impl Trainer {
                 );
             }
             loss_sum += lv;
-            a0_sum += l.a0_loss.to_scalar::<f32>()?;
-            let g = (l.loss / acc as f64)?.backward()?;
-            for (k, v) in self.vars.iter().enumerate() {
-                if let Some(gk) = g.get(v.as_tensor()) {
+            a0_sum += a0;
+            for (k, gk) in g.into_iter().enumerate() {
+                if let Some(gk) = gk {
                     grads[k] = Some(match grads[k].take() {
                         Some(acc) => (acc + gk)?,
-                        None => gk.clone(),
+                        None => gk,
                     });
                 }
             }
