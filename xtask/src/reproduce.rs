@@ -298,9 +298,10 @@ mod rate {
     /// One DLP encoding of an image (cpu preset: 155 images/s).
     pub const ENCODE_IMAGE: f64 = 0.0065;
     /// One token of one training window (an optimiser step is two micro-batches), cpu net:
-    /// 0.50 s per step of 2 × 16 windows of 125 tokens. Tiny and paper scaled from earlier
-    /// measurements.
-    pub const TRAIN_TOKEN_WINDOW_CPU: f64 = 1.25e-4;
+    /// 0.22 s per step of 2 × 16 windows of 125 tokens, the two micro-batches side by side
+    /// (0.42 s one after the other). Tiny and paper scaled from earlier measurements, made
+    /// before the micro-batches ran side by side.
+    pub const TRAIN_TOKEN_WINDOW_CPU: f64 = 5.5e-5;
     pub const TRAIN_TOKEN_WINDOW_TINY: f64 = 1.6e-5;
     pub const TRAIN_TOKEN_WINDOW_PAPER: f64 = 6.5e-4;
     /// One MPC environment step per sampler step per token (batch 16).
