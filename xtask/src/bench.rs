@@ -15,7 +15,8 @@ pub enum BenchWhat {
     Render,
     /// The EC-Diffuser denoiser: training step (batch 32, forward + backward + Adam) and T=5
     /// sampling at batch 1 and 96, at the paper and CPU configurations (2 views × 24 particles
-    /// × 10 features, horizon 5), as `shared/bench/torch_ecdiffuser_ref.py` measures PyTorch.
+    /// × 10 features, horizon 5), as `shared/bench/torch_ecdiffuser_ref.py` measures PyTorch;
+    /// also an optimiser step of two micro-batches of 16 (their passes side by side).
     Denoiser,
     /// Kitchen environment steps per second (random actions), without and with rendering.
     Kitchen,
@@ -352,6 +353,13 @@ fn bench_denoiser(a: &BenchArgs) -> Result<()> {
             trainer.train_step(&diffusion, &net, &data, &dev)?;
             Ok(())
         })?;
+        // The quick preset's step: two micro-batches of 16, whose passes run side by side.
+        let tcfg2 = TrainConfig { batch: 16, accumulate: 2, ..TrainConfig::paper() };
+        let mut trainer2 = Trainer::new(tcfg2, &varmap)?;
+        let train2_s = median_seconds(iters, || {
+            trainer2.train_step(&diffusion, &net, &data, &dev)?;
+            Ok(())
+        })?;
         // Sampling runs as a loaded policy does, on frozen weights.
         net.freeze_weights()?;
         let mut sample = Vec::new();
@@ -366,7 +374,7 @@ fn bench_denoiser(a: &BenchArgs) -> Result<()> {
         }
         rows.push(serde_json::json!({
             "config": name, "params": ec_transformer::num_parameters(&varmap),
-            "train_step_s": train_s, "sample_b1_s": sample[0], "sample_b96_s": sample[1],
+            "train_step_s": train_s, "train_step_2x16_s": train2_s, "sample_b1_s": sample[0], "sample_b96_s": sample[1],
             "threads": rayon::current_num_threads(), "kernels": format!("{:?}", a.kernels),
         }));
     }
@@ -377,15 +385,21 @@ fn bench_denoiser(a: &BenchArgs) -> Result<()> {
             "denoiser, 2 views × 24 particles × 10 features, horizon 5 (245 tokens), batch 32"
         );
         println!(
-            "{:<8} {:>11} {:>14} {:>16} {:>17}",
-            "config", "params", "train step s", "sample T=5 b1 s", "sample T=5 b96 s"
+            "{:<8} {:>11} {:>14} {:>16} {:>16} {:>17}",
+            "config",
+            "params",
+            "train step s",
+            "train 2×16 s",
+            "sample T=5 b1 s",
+            "sample T=5 b96 s"
         );
         for r in &rows {
             println!(
-                "{:<8} {:>11} {:>14.3} {:>16.3} {:>17.3}",
+                "{:<8} {:>11} {:>14.3} {:>16.3} {:>16.3} {:>17.3}",
                 r["config"].as_str().unwrap_or("?"),
                 r["params"].as_u64().unwrap_or(0),
                 r["train_step_s"].as_f64().unwrap_or(0.0),
+                r["train_step_2x16_s"].as_f64().unwrap_or(0.0),
                 r["sample_b1_s"].as_f64().unwrap_or(0.0),
                 r["sample_b96_s"].as_f64().unwrap_or(0.0)
             );
