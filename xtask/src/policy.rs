@@ -98,6 +98,9 @@ pub struct TrainArgs {
     /// Adam learning rate (the original's 8e-5 by default).
     #[arg(long)]
     pub lr: Option<f64>,
+    /// Weight of the first action in the L1 loss (the original's 10; an experiment's option).
+    #[arg(long)]
+    pub action_weight: Option<f32>,
     /// Train on windows starting at most this many steps after an episode's last non-idle
     /// action (the scripted experts idle once done; default: every window, as the original).
     #[arg(long)]
@@ -283,7 +286,13 @@ pub fn train(a: TrainArgs) -> Result<()> {
     net_cfg.layers = a.layers.unwrap_or(net_cfg.layers);
     net_cfg.heads = a.heads.unwrap_or(net_cfg.heads);
     net_cfg.validate().map_err(|e| anyhow::anyhow!("--width/--layers/--heads: {e}"))?;
-    let diffusion_cfg = DiffusionConfig::paper(HORIZON, ad, views * k * f);
+    let mut diffusion_cfg = DiffusionConfig::paper(HORIZON, ad, views * k * f);
+    if let Some(w) = a.action_weight {
+        if !(w.is_finite() && w > 0.0) {
+            bail!("--action-weight must be a number > 0, got {w}");
+        }
+        diffusion_cfg.action_weight = w;
+    }
     let diffusion = Diffusion::new(diffusion_cfg.clone(), &dev)?;
     let varmap = VarMap::new();
     let net =
@@ -328,6 +337,16 @@ pub fn train(a: TrainArgs) -> Result<()> {
                     old.dataset,
                     a.data.display(),
                     differ.join(" and ")
+                );
+            }
+            // ... with the same loss ...
+            if old.diffusion != diffusion_cfg {
+                bail!(
+                    "{} holds a run trained with diffusion settings {:?}; these options give \
+                     {:?} (pass the same --action-weight, or use another --out)",
+                    a.out.display(),
+                    old.diffusion,
+                    diffusion_cfg
                 );
             }
             // ... and from the weights it started from.
@@ -778,6 +797,7 @@ mod tests {
             checkpoint_every: 2,
             log_every: 1,
             lr: None,
+            action_weight: None,
             idle_tail: None,
             dlp: None,
             topk: None,
@@ -836,6 +856,12 @@ mod tests {
         assert!(PolicySpec::load(&c).expect("spec").parts.init_from.is_some(), "kept on resume");
         let e = train(train_args(&data, &c, 4)).err().map(|e| e.to_string()).unwrap_or_default();
         assert!(e.contains("started from") && e.contains("--init-from"), "{e}");
+        // Another loss weight is another run: refused on resume, and a weight ≤ 0 at once.
+        let weighted = |w| TrainArgs { action_weight: Some(w), ..train_args(&data, &a, 6) };
+        let e = train(weighted(50.0)).err().map(|e| e.to_string()).unwrap_or_default();
+        assert!(e.contains("diffusion settings") && e.contains("--action-weight"), "{e}");
+        let e = train(weighted(0.0)).err().map(|e| e.to_string()).unwrap_or_default();
+        assert!(e.contains("--action-weight must be"), "{e}");
         // Demonstrations of other seeds: held out, and no data to resume the run on.
         let other = tmp.path().join("other");
         rollout::collect_dataset(
