@@ -374,7 +374,8 @@ fn bench_denoiser(a: &BenchArgs) -> Result<()> {
         }
         rows.push(serde_json::json!({
             "config": name, "params": ec_transformer::num_parameters(&varmap),
-            "train_step_s": train_s, "train_step_2x16_s": train2_s, "sample_b1_s": sample[0], "sample_b96_s": sample[1],
+            "train_step_s": train_s, "train_step_2x16_s": train2_s,
+            "sample_b1_s": sample[0], "sample_b96_s": sample[1],
             "threads": rayon::current_num_threads(), "kernels": format!("{:?}", a.kernels),
         }));
     }
