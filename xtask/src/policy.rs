@@ -287,12 +287,8 @@ pub fn train(a: TrainArgs) -> Result<()> {
     net_cfg.heads = a.heads.unwrap_or(net_cfg.heads);
     net_cfg.validate().map_err(|e| anyhow::anyhow!("--width/--layers/--heads: {e}"))?;
     let mut diffusion_cfg = DiffusionConfig::paper(HORIZON, ad, views * k * f);
-    if let Some(w) = a.action_weight {
-        if !(w.is_finite() && w > 0.0) {
-            bail!("--action-weight must be a number > 0, got {w}");
-        }
-        diffusion_cfg.action_weight = w;
-    }
+    diffusion_cfg.action_weight = a.action_weight.unwrap_or(diffusion_cfg.action_weight);
+    diffusion_cfg.validate().map_err(|e| anyhow::anyhow!("--action-weight: {e}"))?;
     let diffusion = Diffusion::new(diffusion_cfg.clone(), &dev)?;
     let varmap = VarMap::new();
     let net =
@@ -861,7 +857,7 @@ mod tests {
         let e = train(weighted(50.0)).err().map(|e| e.to_string()).unwrap_or_default();
         assert!(e.contains("diffusion settings") && e.contains("--action-weight"), "{e}");
         let e = train(weighted(0.0)).err().map(|e| e.to_string()).unwrap_or_default();
-        assert!(e.contains("--action-weight must be"), "{e}");
+        assert!(e.contains("--action-weight: action_weight must be > 0"), "{e}");
         // Demonstrations of other seeds: held out, and no data to resume the run on.
         let other = tmp.path().join("other");
         rollout::collect_dataset(
