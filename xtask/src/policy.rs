@@ -151,6 +151,10 @@ pub struct TrainArgs {
     /// Attention heads in place of the preset's.
     #[arg(long)]
     pub heads: Option<usize>,
+    /// Standard deviation of the attention's query and key weights at initialisation in place
+    /// of the original's 0.02 (saved in the network config; a resume must give the same).
+    #[arg(long)]
+    pub qk_init_std: Option<f64>,
     /// Start from the weights (model and EMA) of this trained policy instead of a fresh
     /// initialisation, with fresh Adam moments and step 0: fine-tuning, e.g. on all particles of
     /// a run trained on the first K (the network has no per-particle parameters). The network
@@ -285,7 +289,10 @@ pub fn train(a: TrainArgs) -> Result<()> {
     }
     net_cfg.layers = a.layers.unwrap_or(net_cfg.layers);
     net_cfg.heads = a.heads.unwrap_or(net_cfg.heads);
-    net_cfg.validate().map_err(|e| anyhow::anyhow!("--width/--layers/--heads: {e}"))?;
+    net_cfg.qk_init_std = a.qk_init_std;
+    net_cfg
+        .validate()
+        .map_err(|e| anyhow::anyhow!("--width/--layers/--heads/--qk-init-std: {e}"))?;
     let mut diffusion_cfg = DiffusionConfig::paper(HORIZON, ad, views * k * f);
     diffusion_cfg.action_weight = a.action_weight.unwrap_or(diffusion_cfg.action_weight);
     diffusion_cfg.validate().map_err(|e| anyhow::anyhow!("--action-weight: {e}"))?;
@@ -333,6 +340,16 @@ pub fn train(a: TrainArgs) -> Result<()> {
                     old.dataset,
                     a.data.display(),
                     differ.join(" and ")
+                );
+            }
+            // ... the same network (a width shows in the shapes, an initialisation does not) ...
+            if old.net != net_cfg {
+                bail!(
+                    "{} holds a run of network {:?}; these options give {:?} (pass the same \
+                     --preset/--width/--layers/--heads/--qk-init-std, or use another --out)",
+                    a.out.display(),
+                    old.net,
+                    net_cfg
                 );
             }
             // ... with the same loss ...
@@ -807,6 +824,7 @@ mod tests {
             width: None,
             layers: None,
             heads: None,
+            qk_init_std: None,
             init_from: None,
         }
     }
@@ -858,6 +876,12 @@ mod tests {
         assert!(e.contains("diffusion settings") && e.contains("--action-weight"), "{e}");
         let e = train(weighted(0.0)).err().map(|e| e.to_string()).unwrap_or_default();
         assert!(e.contains("--action-weight: action_weight must be > 0"), "{e}");
+        // So is another query/key initialisation, and a standard deviation ≤ 0 at once.
+        let qk = |s| TrainArgs { qk_init_std: Some(s), ..train_args(&data, &a, 6) };
+        let e = train(qk(0.08)).err().map(|e| e.to_string()).unwrap_or_default();
+        assert!(e.contains("holds a run of network") && e.contains("--qk-init-std"), "{e}");
+        let e = train(qk(0.0)).err().map(|e| e.to_string()).unwrap_or_default();
+        assert!(e.contains("--qk-init-std: qk_init_std must be a finite number > 0"), "{e}");
         // Demonstrations of other seeds: held out, and no data to resume the run on.
         let other = tmp.path().join("other");
         rollout::collect_dataset(

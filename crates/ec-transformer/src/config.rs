@@ -36,6 +36,11 @@ pub struct Config {
     /// Dropout probability. Every EC-Diffuser config uses 0.0; dropout is not implemented, so
     /// [`Config::validate`] rejects any other value.
     pub dropout: f32,
+    /// Standard deviation of the attention's query and key weights at initialisation in place
+    /// of the original's 0.02 (every other transformer Linear keeps 0.02). `None`: the
+    /// original. Not written when `None`, so older configs and their hashes are unchanged.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub qk_init_std: Option<f64>,
 }
 
 /// Why a [`Config`] cannot build a network.
@@ -60,6 +65,8 @@ pub enum ConfigError {
          got {dropout}"
     )]
     Dropout { dropout: f32 },
+    #[error("qk_init_std must be a finite number > 0, got {std}")]
+    QkInitStd { std: f64 },
 }
 
 impl Config {
@@ -84,6 +91,7 @@ impl Config {
             entities_per_view,
             features,
             dropout: 0.0,
+            qk_init_std: None,
         }
     }
 
@@ -155,6 +163,11 @@ impl Config {
         if self.dropout != 0.0 {
             return Err(ConfigError::Dropout { dropout: self.dropout });
         }
+        if let Some(std) = self.qk_init_std
+            && !(std > 0.0 && std.is_finite())
+        {
+            return Err(ConfigError::QkInitStd { std });
+        }
         Ok(())
     }
 
@@ -220,6 +233,11 @@ mod tests {
         assert!(msg(Config { width: 255, heads: 5, ..ok.clone() }).contains("got 255"));
         assert!(msg(Config { width: 2, heads: 1, ..ok.clone() }).starts_with("width must be even"));
         assert!(msg(Config { dropout: 0.1, ..ok.clone() }).contains("got 0.1"));
+        for bad in [0.0, -0.02, f64::NAN] {
+            let m = msg(Config { qk_init_std: Some(bad), ..ok.clone() });
+            assert!(m.starts_with("qk_init_std must be a finite number > 0"), "{m}");
+        }
+        assert_eq!(Config { qk_init_std: Some(0.08), ..ok.clone() }.validate(), Ok(()));
         assert_eq!(
             Config { width: 250, ..ok.clone() }.validate(),
             Err(ConfigError::WidthNotDivisibleByHeads { width: 250, heads: 8 })

@@ -283,6 +283,7 @@ mod tests {
             entities_per_view: 3,
             features: 4,
             dropout: 0.0,
+            qk_init_std: None,
         }
     }
 
@@ -486,6 +487,34 @@ mod tests {
         }
         let enc = values("view1_encoding")?;
         assert!(enc.iter().any(|&x| x != 0.0) && enc.iter().all(|x| x.abs() < 0.15));
+        Ok(())
+    }
+
+    #[test]
+    fn qk_init_std_scales_only_the_queries_and_keys() -> Result<()> {
+        let base = Config { width: 64, hidden: 48, ..small(2) };
+        let wide = Config { qk_init_std: Some(0.08), ..base.clone() };
+        let (a, _) = seeded(&base, 3)?;
+        let (b, _) = seeded(&wide, 3)?;
+        let get = |m: &VarMap, name: &str| -> Result<Vec<f32>> {
+            let vars = m.data().lock().map_err(|_| candle_core::Error::msg("poisoned"))?;
+            vars[name].as_tensor().flatten_all()?.to_vec1::<f32>()
+        };
+        for name in ["blocks.0.attn.query.weight", "blocks.1.attn.key.weight"] {
+            let name = format!("particle_transformer.{name}");
+            let (x, y) = (get(&a, &name)?, get(&b, &name)?);
+            // The same seeded draws, four times as large.
+            assert!(x.iter().zip(&y).all(|(x, y)| (4.0 * x - y).abs() <= 1e-6 * y.abs().max(1.0)));
+        }
+        for name in ["blocks.0.attn.value.weight", "blocks.0.attn.proj.weight", "head.weight"] {
+            let name = format!("particle_transformer.{name}");
+            assert_eq!(get(&a, &name)?, get(&b, &name)?, "{name}");
+        }
+        // `None` is not written, so a config saved before the option reads and hashes the same.
+        let json = serde_json::to_value(&base).map_err(candle_core::Error::wrap)?;
+        assert!(json.get("qk_init_std").is_none());
+        let back: Config = serde_json::from_value(json).map_err(candle_core::Error::wrap)?;
+        assert_eq!(back, base);
         Ok(())
     }
 

@@ -40,8 +40,19 @@ pub(crate) fn linear_transformer(
     bias: bool,
     vb: VarBuilder,
 ) -> Result<Linear> {
+    linear_transformer_std(fan_in, fan_out, bias, INIT_STD, vb)
+}
+
+/// [`linear_transformer`] with weight ~ N(0, `std`) (`Config::qk_init_std`).
+pub(crate) fn linear_transformer_std(
+    fan_in: usize,
+    fan_out: usize,
+    bias: bool,
+    std: f64,
+    vb: VarBuilder,
+) -> Result<Linear> {
     let weight =
-        vb.get_with_hints((fan_out, fan_in), "weight", Init::Randn { mean: 0.0, stdev: INIT_STD })?;
+        vb.get_with_hints((fan_out, fan_in), "weight", Init::Randn { mean: 0.0, stdev: std })?;
     let bias =
         if bias { Some(vb.get_with_hints(fan_out, "bias", Init::Const(0.0))?) } else { None };
     Ok(Linear::new(weight, bias))

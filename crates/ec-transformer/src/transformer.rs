@@ -15,7 +15,7 @@ use candle_nn::{Init, Linear, Module, VarBuilder};
 use crate::config::Config;
 use crate::layers::{
     FrozenMlp, INIT_STD, Kernels, LN_EPS, layer_norm, linear_gelu, linear_nd, linear_transformer,
-    modulate,
+    linear_transformer_std, modulate,
 };
 use ec_kernels::PackedLinear;
 
@@ -37,9 +37,10 @@ struct SelfAttention {
 impl SelfAttention {
     fn new(cfg: &Config, vb: VarBuilder) -> Result<Self> {
         let d = cfg.width;
+        let qk_std = cfg.qk_init_std.unwrap_or(INIT_STD);
         Ok(Self {
-            query: linear_transformer(d, d, false, vb.pp("query"))?,
-            key: linear_transformer(d, d, false, vb.pp("key"))?,
+            query: linear_transformer_std(d, d, false, qk_std, vb.pp("query"))?,
+            key: linear_transformer_std(d, d, false, qk_std, vb.pp("key"))?,
             value: linear_transformer(d, d, false, vb.pp("value"))?,
             proj: linear_transformer(d, d, false, vb.pp("proj"))?,
             heads: cfg.heads,
