@@ -221,7 +221,9 @@ pub fn train_dlp(a: TrainDlpArgs) -> Result<()> {
         (t, vm, m)
     };
     let cfg = trainer.cfg.clone();
-    std::fs::write(a.out.join("config.json"), serde_json::to_vec_pretty(&cfg)?)?;
+    let cfg_path = a.out.join("config.json");
+    ec_data::atomic::write_atomic(&cfg_path, &serde_json::to_vec_pretty(&cfg)?)
+        .with_context(|| format!("writing {}", cfg_path.display()))?;
     let datasets = open_all(&a.data)?;
     let refs: Vec<&Dataset> = datasets.iter().collect();
     let splits = load_splits(&refs, cfg.image_size, a.seed)?;

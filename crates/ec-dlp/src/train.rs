@@ -16,7 +16,7 @@ use crate::nn::Kernels;
 use crate::seeded_var_builder;
 use candle_core::{DType, Device, Result, Tensor, Var};
 use candle_nn::VarMap;
-use ec_data::atomic::{temp_path, write_atomic};
+use ec_data::atomic::write_atomic;
 use rand::SeedableRng;
 use rand::seq::SliceRandom;
 use rand_chacha::ChaCha8Rng;
@@ -75,12 +75,13 @@ pub fn save_model(dir: &Path, cfg: &Config, varmap: &VarMap) -> Result<()> {
     let map: HashMap<String, Tensor> =
         names.into_iter().zip(vars.iter().map(|v| v.as_tensor().clone())).collect();
     let path = dir.join(MODEL_TENSORS);
-    let tmp = temp_path(&path);
-    candle_core::safetensors::save(&map, &tmp)?;
-    std::fs::rename(&tmp, &path).map_err(|e| err(&path, e))?;
+    let bytes = safetensors::tensor::serialize(&map, None)
+        .map_err(|e| candle_core::Error::msg(format!("{}: {e}", path.display())))?;
+    write_atomic(&path, &bytes).map_err(|e| err(&path, e))?;
     let meta = ModelMeta { format: MODEL_FORMAT.into(), version: VERSION, config: cfg.clone() };
     let json = serde_json::to_vec_pretty(&meta).map_err(candle_core::Error::wrap)?;
-    write_atomic(&dir.join(MODEL_META), &json)?;
+    let meta_path = dir.join(MODEL_META);
+    write_atomic(&meta_path, &json).map_err(|e| err(&meta_path, e))?;
     Ok(())
 }
 
