@@ -38,7 +38,7 @@ pub enum NetPreset {
     Tiny,
 }
 
-/// The planning horizon of every policy `train` builds (the original's 5).
+/// The planning horizon `train` builds by default (the original's 5; `--horizon` changes it).
 const HORIZON: usize = 5;
 
 /// The network `train` builds for `preset` on entities of this shape, before `--width`,
@@ -155,6 +155,11 @@ pub struct TrainArgs {
     /// of the original's 0.02 (saved in the network config; a resume must give the same).
     #[arg(long)]
     pub qk_init_std: Option<f64>,
+    /// Planning horizon H in place of the original's 5: each window is the current state, H − 2
+    /// free future states and the goal, with an action at every step (an experiment's option:
+    /// fewer tokens, a cheaper step). At least 2.
+    #[arg(long)]
+    pub horizon: Option<usize>,
     /// Start from the weights (model and EMA) of this trained policy instead of a fresh
     /// initialisation, with fresh Adam moments and step 0: fine-tuning, e.g. on all particles of
     /// a run trained on the first K (the network has no per-particle parameters). The network
@@ -270,7 +275,11 @@ pub fn train(a: TrainArgs) -> Result<()> {
         }
         train_cfg.grow = Some(Grow { start, accumulate });
     }
-    let data = Windows::load_with_idle_tail(&ds, &fields, HORIZON, train_cfg.idle_tail)
+    let horizon = a.horizon.unwrap_or(HORIZON);
+    if horizon < 2 {
+        bail!("--horizon {horizon}: the horizon must be ≥ 2 (the current state and the goal)");
+    }
+    let data = Windows::load_with_idle_tail(&ds, &fields, horizon, train_cfg.idle_tail)
         .with_context(|| format!("windows of {}", a.data.display()))?;
     let (views, k, f) = match &dlp_source {
         None => {
@@ -290,10 +299,11 @@ pub fn train(a: TrainArgs) -> Result<()> {
     net_cfg.layers = a.layers.unwrap_or(net_cfg.layers);
     net_cfg.heads = a.heads.unwrap_or(net_cfg.heads);
     net_cfg.qk_init_std = a.qk_init_std;
+    net_cfg.horizon = horizon;
     net_cfg
         .validate()
         .map_err(|e| anyhow::anyhow!("--width/--layers/--heads/--qk-init-std: {e}"))?;
-    let mut diffusion_cfg = DiffusionConfig::paper(HORIZON, ad, views * k * f);
+    let mut diffusion_cfg = DiffusionConfig::paper(horizon, ad, views * k * f);
     diffusion_cfg.action_weight = a.action_weight.unwrap_or(diffusion_cfg.action_weight);
     diffusion_cfg.validate().map_err(|e| anyhow::anyhow!("--action-weight: {e}"))?;
     let diffusion = Diffusion::new(diffusion_cfg.clone(), &dev)?;
@@ -825,12 +835,14 @@ mod tests {
             layers: None,
             heads: None,
             qk_init_std: None,
+            horizon: None,
             init_from: None,
         }
     }
 
     #[test]
     fn collect_train_resume_eval_end_to_end() {
+        ec_render::private_runtime_dir(); // the evaluation's GIFs render
         let tmp = tempfile::tempdir().expect("tmp");
         let data = tmp.path().join("demos");
         let mut cfg = PushEnvConfig::new(Task::PushCube, 1);
@@ -947,6 +959,20 @@ mod tests {
         assert!(tmp.path().join("eval").join(EVAL_JSON).exists());
         assert_eq!(r.gifs, ["episode0.gif"]);
         assert!(tmp.path().join("eval/episode0.gif").exists());
+        // Another horizon: windows, network and diffusion of that length, and the policy acts
+        // with it; a horizon below 2 (no room for the state and the goal) is refused.
+        let h3 = tmp.path().join("h3");
+        train(TrainArgs { horizon: Some(3), ..train_args(&data, &h3, 2) }).expect("horizon 3");
+        let spec = PolicySpec::load(&h3).expect("spec");
+        assert_eq!((spec.net.horizon, spec.diffusion.horizon), (3, 3));
+        let out = Some(tmp.path().join("eval-h3"));
+        let r = eval_policy(&EvalArgs { policy: h3.clone(), out, ..eval_args_for(1) });
+        assert_eq!(r.expect("eval at horizon 3").per_episode.len(), eval_args_for(1).episodes);
+        let h1 = TrainArgs { horizon: Some(1), ..train_args(&data, &tmp.path().join("h1"), 2) };
+        let e = train(h1).err().map(|e| e.to_string()).unwrap_or_default();
+        assert!(e.contains("--horizon 1: the horizon must be ≥ 2"), "{e}");
+        let e = train(TrainArgs { horizon: Some(4), ..train_args(&data, &h3, 3) }).err();
+        assert!(e.map(|e| e.to_string()).unwrap_or_default().contains("holds a run of network"));
         // A policy for 1 cube refuses a 2-cube environment with a clear error.
         let bad = EvalArgs { policy: a, out: Some(tmp.path().join("bad")), ..eval_args_for(2) };
         let e = eval_policy(&bad).err().map(|e| e.to_string()).unwrap_or_default();

@@ -150,6 +150,8 @@ struct Sizes {
     /// steps (docs/ARCHITECTURE.md, "How fast the method learns").
     train_lr: Option<f64>,
     idle_tail: Option<usize>,
+    /// `train --horizon H` (`None`: the original's 5).
+    horizon: Option<usize>,
     eval_episodes: usize,
     eval_batch: usize,
     ddim: Option<usize>,
@@ -181,6 +183,7 @@ fn sizes(p: Preset) -> Sizes {
             finetune_all: Some(PerCount(&[4])),
             train_lr: None,
             idle_tail: None,
+            horizon: None,
             eval_episodes: 4,
             eval_batch: 4,
             ddim: Some(2),
@@ -221,6 +224,7 @@ fn sizes(p: Preset) -> Sizes {
             finetune_all: Some(PerCount(&[8_000])),
             train_lr: Some(6e-4),
             idle_tail: Some(3),
+            horizon: None,
             eval_episodes: 96,
             eval_batch: 16,
             ddim: None,
@@ -249,6 +253,7 @@ fn sizes(p: Preset) -> Sizes {
             finetune_all: None,
             train_lr: Some(6e-4),
             idle_tail: Some(3),
+            horizon: None,
             eval_episodes: 96,
             eval_batch: 16,
             ddim: None,
@@ -277,6 +282,7 @@ fn sizes(p: Preset) -> Sizes {
             finetune_all: None,
             train_lr: None,
             idle_tail: None,
+            horizon: None,
             eval_episodes: 96,
             eval_batch: 16,
             ddim: None,
@@ -386,8 +392,8 @@ fn env_cfg(task: Task, n: usize, s: &Sizes) -> PushEnvConfig {
     c
 }
 
-/// Tokens of one denoiser window: at each of the 5 horizon steps, an action token and every
-/// entity.
+/// Tokens of one denoiser window: at each of the H horizon steps (the original's 5 unless the
+/// preset sets one), an action token and every entity.
 fn tokens(method: Method, cfg: &PushEnvConfig, s: &Sizes) -> f64 {
     let per_step = match method {
         // Two views of the DLP preset's M particles, or of the first K of them.
@@ -397,7 +403,16 @@ fn tokens(method: Method, cfg: &PushEnvConfig, s: &Sizes) -> f64 {
         }
         Method::Gt => cfg.num_objects + 1,
     };
-    (5 * (1 + per_step)) as f64
+    (s.horizon.unwrap_or(5) * (1 + per_step)) as f64
+}
+
+/// A policy stage's config with `"horizon": H` when the preset sets one; without it the key is
+/// absent, so the hashes of the stages of presets without a horizon stay what they were.
+fn with_horizon(mut config: Value, horizon: Option<usize>) -> Value {
+    if let (Some(h), Some(obj)) = (horizon, config.as_object_mut()) {
+        obj.insert("horizon".into(), json!(h));
+    }
+    config
 }
 
 fn build_plan(s: &Sizes) -> Vec<Stage> {
@@ -496,7 +511,7 @@ fn build_plan(s: &Sizes) -> Vec<Stage> {
                     st.push(Stage {
                         kind: "policy",
                         label: format!("{}-{}-seed{seed}", method.key(), env_label(c)),
-                        config: json!({"data": hash_of(&st, data), "dlp": (method == Method::Dlp).then(|| dlp.map(|d| hash_of(&st, d))), "method": method, "net": format!("{:?}", s.net), "defaults": crate::policy::train_defaults(s.net), "steps": steps, "batch": s.train_batch, "grow": s.train_grow, "first": first, "lr": s.train_lr, "idle_tail": s.idle_tail, "seed": 42 + seed}),
+                        config: with_horizon(json!({"data": hash_of(&st, data), "dlp": (method == Method::Dlp).then(|| dlp.map(|d| hash_of(&st, d))), "method": method, "net": format!("{:?}", s.net), "defaults": crate::policy::train_defaults(s.net), "steps": steps, "batch": s.train_batch, "grow": s.train_grow, "first": first, "lr": s.train_lr, "idle_tail": s.idle_tail, "seed": 42 + seed}), s.horizon),
                         resumable: true,
                         est_secs: windows * tok * per_tok,
                         job: Job::Train {
@@ -520,7 +535,7 @@ fn build_plan(s: &Sizes) -> Vec<Stage> {
                         st.push(Stage {
                             kind: "policy",
                             label: format!("{}-{}-seed{seed}-all", method.key(), env_label(c)),
-                            config: json!({"from": hash_of(&st, policy), "data": hash_of(&st, data), "dlp": dlp.map(|d| hash_of(&st, d)), "steps": ft, "batch": s.train_batch, "grow": 0, "lr": s.train_lr, "idle_tail": s.idle_tail, "seed": train_seed}),
+                            config: with_horizon(json!({"from": hash_of(&st, policy), "data": hash_of(&st, data), "dlp": dlp.map(|d| hash_of(&st, d)), "steps": ft, "batch": s.train_batch, "grow": 0, "lr": s.train_lr, "idle_tail": s.idle_tail, "seed": train_seed}), s.horizon),
                             resumable: true,
                             est_secs: micro_batches(ft as f64, ft, Some(0))
                                 * batch as f64
@@ -889,6 +904,9 @@ fn run_job(st: &Stage, dir: &Path, dirs: &[PathBuf], s: &Sizes) -> Result<Value>
             }
             if let Some(t) = s.idle_tail {
                 argv.extend(strs(&["--idle-tail", &t.to_string()]));
+            }
+            if let Some(h) = s.horizon {
+                argv.extend(strs(&["--horizon", &h.to_string()]));
             }
             let t0 = Instant::now();
             crate::policy::train(verb_args::<TrainArgs>("train", &argv)?)?;
@@ -1535,6 +1553,25 @@ mod tests {
             })
             .collect();
         assert_eq!(firsts, vec![Some(12), None, Some(16), None]);
+    }
+
+    #[test]
+    fn a_horizon_changes_the_policy_stages_and_what_follows_them_only() {
+        let q = sizes(Preset::Quick);
+        let h3 = Sizes { horizon: Some(3), ..q.clone() };
+        let one = env_cfg(Task::PushCube, 1, &q);
+        assert_eq!((tokens(Method::Dlp, &one, &q), tokens(Method::Dlp, &one, &h3)), (125.0, 75.0));
+        let (a, b) = (build_plan(&q), build_plan(&h3));
+        assert_eq!(a.len(), b.len());
+        for (x, y) in a.iter().zip(&b) {
+            let trained = matches!(x.kind, "policy" | "eval");
+            assert_eq!(x.hash() != y.hash(), trained, "{} {}", x.kind, x.label);
+            assert_eq!(
+                y.config.get("horizon").and_then(Value::as_u64),
+                (x.kind == "policy").then_some(3)
+            );
+            assert!(x.config.get("horizon").is_none(), "no key without a horizon: the old hashes");
+        }
     }
 
     #[test]
