@@ -39,7 +39,7 @@ pub enum NetPreset {
 }
 
 /// The planning horizon `train` builds by default (the original's 5; `--horizon` changes it).
-const HORIZON: usize = 5;
+pub(crate) const HORIZON: usize = 5;
 
 /// The network `train` builds for `preset` on entities of this shape, before `--width`,
 /// `--layers` and `--heads`.
@@ -276,9 +276,10 @@ pub fn train(a: TrainArgs) -> Result<()> {
         train_cfg.grow = Some(Grow { start, accumulate });
     }
     let horizon = a.horizon.unwrap_or(HORIZON);
-    if horizon < 2 {
-        bail!("--horizon {horizon}: the horizon must be ≥ 2 (the current state and the goal)");
-    }
+    // The windows need it first; the rule is the diffusion's (its whole config is checked below).
+    DiffusionConfig::paper(horizon, 1, 1)
+        .validate()
+        .map_err(|e| anyhow::anyhow!("--horizon: {e}"))?;
     let data = Windows::load_with_idle_tail(&ds, &fields, horizon, train_cfg.idle_tail)
         .with_context(|| format!("windows of {}", a.data.display()))?;
     let (views, k, f) = match &dlp_source {
@@ -356,7 +357,7 @@ pub fn train(a: TrainArgs) -> Result<()> {
             if old.net != net_cfg {
                 bail!(
                     "{} holds a run of network {:?}; these options give {:?} (pass the same \
-                     --preset/--width/--layers/--heads/--qk-init-std, or use another --out)",
+                     --preset/--width/--layers/--heads/--qk-init-std/--horizon, or use another --out)",
                     a.out.display(),
                     old.net,
                     net_cfg
@@ -970,7 +971,10 @@ mod tests {
         assert_eq!(r.expect("eval at horizon 3").per_episode.len(), eval_args_for(1).episodes);
         let h1 = TrainArgs { horizon: Some(1), ..train_args(&data, &tmp.path().join("h1"), 2) };
         let e = train(h1).err().map(|e| e.to_string()).unwrap_or_default();
-        assert!(e.contains("--horizon 1: the horizon must be ≥ 2"), "{e}");
+        assert!(
+            e.contains("--horizon: horizon must be ≥ 2 (current state and goal), got 1"),
+            "{e}"
+        );
         let e = train(TrainArgs { horizon: Some(4), ..train_args(&data, &h3, 3) }).err();
         assert!(e.map(|e| e.to_string()).unwrap_or_default().contains("holds a run of network"));
         // A policy for 1 cube refuses a 2-cube environment with a clear error.

@@ -403,7 +403,7 @@ fn tokens(method: Method, cfg: &PushEnvConfig, s: &Sizes) -> f64 {
         }
         Method::Gt => cfg.num_objects + 1,
     };
-    (s.horizon.unwrap_or(5) * (1 + per_step)) as f64
+    (s.horizon.unwrap_or(crate::policy::HORIZON) * (1 + per_step)) as f64
 }
 
 /// A policy stage's config with `"horizon": H` when the preset sets one; without it the key is
