@@ -275,13 +275,10 @@ pub fn train(a: TrainArgs) -> Result<()> {
         }
         train_cfg.grow = Some(Grow { start, accumulate });
     }
+    // The windows refuse a horizon below 2 themselves; the context names the flag.
     let horizon = a.horizon.unwrap_or(HORIZON);
-    // The windows need it first; the rule is the diffusion's (its whole config is checked below).
-    DiffusionConfig::paper(horizon, 1, 1)
-        .validate()
-        .map_err(|e| anyhow::anyhow!("--horizon: {e}"))?;
     let data = Windows::load_with_idle_tail(&ds, &fields, horizon, train_cfg.idle_tail)
-        .with_context(|| format!("windows of {}", a.data.display()))?;
+        .with_context(|| format!("windows of {} (--horizon {horizon})", a.data.display()))?;
     let (views, k, f) = match &dlp_source {
         None => {
             let states = ds.field_spec("states").context("no 'states' field")?.shape.clone();
@@ -970,11 +967,8 @@ mod tests {
         let r = eval_policy(&EvalArgs { policy: h3.clone(), out, ..eval_args_for(1) });
         assert_eq!(r.expect("eval at horizon 3").per_episode.len(), eval_args_for(1).episodes);
         let h1 = TrainArgs { horizon: Some(1), ..train_args(&data, &tmp.path().join("h1"), 2) };
-        let e = train(h1).err().map(|e| e.to_string()).unwrap_or_default();
-        assert!(
-            e.contains("--horizon: horizon must be ≥ 2 (current state and goal), got 1"),
-            "{e}"
-        );
+        let e = train(h1).err().map(|e| format!("{e:#}")).unwrap_or_default();
+        assert!(e.contains("(--horizon 1)") && e.contains("horizon must be ≥ 2, got 1"), "{e}");
         let e = train(TrainArgs { horizon: Some(4), ..train_args(&data, &h3, 3) }).err();
         assert!(e.map(|e| e.to_string()).unwrap_or_default().contains("holds a run of network"));
         // A policy for 1 cube refuses a 2-cube environment with a clear error.
