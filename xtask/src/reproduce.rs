@@ -150,8 +150,8 @@ struct Sizes {
     /// steps (docs/ARCHITECTURE.md, "How fast the method learns").
     train_lr: Option<f64>,
     idle_tail: Option<usize>,
-    /// `train --horizon H` (`None`: the original's 5).
-    horizon: Option<usize>,
+    /// `train --horizon H` by object count (`None`: the original's 5 for every count).
+    horizon: Option<PerCount>,
     eval_episodes: usize,
     eval_batch: usize,
     ddim: Option<usize>,
@@ -190,8 +190,10 @@ fn sizes(p: Preset) -> Sizes {
             gifs: 1,
         },
         // The settings measured to work on this 2-core machine (docs/ARCHITECTURE.md, "From
-        // pixels"): the DLP of `runs/dlp-app3` (random images of 3–6 cubes, 6 epochs with a
-        // 500 + 1,500-step schedule), 2,000 demonstrations, and a cpu-net policy on each
+        // pixels"): the DLP of `runs/dlp-app3` (random images of 3–6 cubes, with a 500 +
+        // 1,500-step schedule; 3 epochs since December 22, inside the DLP issue's 60-minute
+        // budget on the AVX2 host, where 6 took 110 min; validation PSNR after epochs 0–5 on the
+        // AVX-512 host 17.8 / 23.4 / 25.9 / 26.0 / 26.9 / 25.5 dB), 2,000 demonstrations, and a cpu-net policy on each
         // view's first 12 / 16 particles with micro-batch 16, lr 6e-4 and idle tail 3, twice the
         // windows per step from step 6,000, 28,000 steps (on 1-cube ground truth: 0.979 / 0.958;
         // at 20,000 steps only 0.906 / 0.875, and from pixels 0.82–0.84 with growth from 12,000).
@@ -200,7 +202,11 @@ fn sizes(p: Preset) -> Sizes {
         // gave 0.823 / 0.833 here, 0.833 / 0.802 after 4,000 more steps, and 0.875 / 0.917 after
         // 4,000 steps on all 24 particles from it instead (0.885 / 0.927 at 5,500; ground truth
         // on the same demonstrations: 1.000 / 1.000), so each policy goes on for 8,000 steps on
-        // all particles ("Seventeenth session").
+        // all particles ("Seventeenth session"). Since December 22 (twenty-first session) 1 cube
+        // trains at horizon 3 (1-cube ground truth at H = 3: 0.958 / 0.927 at 12,000 steps, at
+        // H = 5 0.635 at 16,000; from pixels the first-action error falls as fast per step,
+        // at 0.6 of the step's cost), for 10,000 + 4,000 steps; 2 cubes keep H = 5 (at H = 3
+        // ground truth gave 0.698 / 0.708 at 30,000 steps against 0.865; "Twentieth session").
         Preset::Quick => Sizes {
             tasks: vec![Task::PushCube],
             objects: vec![1, 2],
@@ -212,19 +218,19 @@ fn sizes(p: Preset) -> Sizes {
             random_episode_len: Some(30),
             random_episodes: 100,
             dlp_preset: "cpu",
-            dlp_epochs: 6,
+            dlp_epochs: 3,
             dlp_batch: None,
             dlp_schedule: Some((500, 1500)),
             demos: PerCount(&[2000]),
             net: NetPreset::Cpu,
-            train_steps: PerCount(&[28_000]),
+            train_steps: PerCount(&[10_000, 28_000]),
             train_batch: Some(16),
             train_grow: Some(6_000),
             first: Some(PerCount(&[12, 16])),
-            finetune_all: Some(PerCount(&[8_000])),
+            finetune_all: Some(PerCount(&[4_000, 8_000])),
             train_lr: Some(6e-4),
             idle_tail: Some(3),
-            horizon: None,
+            horizon: Some(PerCount(&[3, 5])),
             eval_episodes: 96,
             eval_batch: 16,
             ddim: None,
@@ -357,6 +363,8 @@ enum Job {
         /// `train --grow-batch-from`: four micro-batches per step from this step on.
         grow: Option<usize>,
         first: Option<usize>,
+        /// `train --horizon` (`None`: the original's 5).
+        horizon: Option<usize>,
         /// The policy stage whose weights this one starts from (`train --init-from`).
         init_from: Option<usize>,
     },
@@ -403,7 +411,12 @@ fn tokens(method: Method, cfg: &PushEnvConfig, s: &Sizes) -> f64 {
         }
         Method::Gt => cfg.num_objects + 1,
     };
-    (s.horizon.unwrap_or(crate::policy::HORIZON) * (1 + per_step)) as f64
+    (horizon(cfg.num_objects, s).unwrap_or(crate::policy::HORIZON) * (1 + per_step)) as f64
+}
+
+/// The preset's `train --horizon` for N objects (`None`: the original's 5).
+fn horizon(n: usize, s: &Sizes) -> Option<usize> {
+    s.horizon.as_ref().map(|h| h.at(n))
 }
 
 /// A policy stage's config with `"horizon": H` when the preset sets one; without it the key is
@@ -511,7 +524,7 @@ fn build_plan(s: &Sizes) -> Vec<Stage> {
                     st.push(Stage {
                         kind: "policy",
                         label: format!("{}-{}-seed{seed}", method.key(), env_label(c)),
-                        config: with_horizon(json!({"data": hash_of(&st, data), "dlp": (method == Method::Dlp).then(|| dlp.map(|d| hash_of(&st, d))), "method": method, "net": format!("{:?}", s.net), "defaults": crate::policy::train_defaults(s.net), "steps": steps, "batch": s.train_batch, "grow": s.train_grow, "first": first, "lr": s.train_lr, "idle_tail": s.idle_tail, "seed": 42 + seed}), s.horizon),
+                        config: with_horizon(json!({"data": hash_of(&st, data), "dlp": (method == Method::Dlp).then(|| dlp.map(|d| hash_of(&st, d))), "method": method, "net": format!("{:?}", s.net), "defaults": crate::policy::train_defaults(s.net), "steps": steps, "batch": s.train_batch, "grow": s.train_grow, "first": first, "lr": s.train_lr, "idle_tail": s.idle_tail, "seed": 42 + seed}), horizon(n, s)),
                         resumable: true,
                         est_secs: windows * tok * per_tok,
                         job: Job::Train {
@@ -522,6 +535,7 @@ fn build_plan(s: &Sizes) -> Vec<Stage> {
                             steps,
                             grow: s.train_grow,
                             first,
+                            horizon: horizon(n, s),
                             init_from: None,
                         },
                     });
@@ -535,7 +549,7 @@ fn build_plan(s: &Sizes) -> Vec<Stage> {
                         st.push(Stage {
                             kind: "policy",
                             label: format!("{}-{}-seed{seed}-all", method.key(), env_label(c)),
-                            config: with_horizon(json!({"from": hash_of(&st, policy), "data": hash_of(&st, data), "dlp": dlp.map(|d| hash_of(&st, d)), "steps": ft, "batch": s.train_batch, "grow": 0, "lr": s.train_lr, "idle_tail": s.idle_tail, "seed": train_seed}), s.horizon),
+                            config: with_horizon(json!({"from": hash_of(&st, policy), "data": hash_of(&st, data), "dlp": dlp.map(|d| hash_of(&st, d)), "steps": ft, "batch": s.train_batch, "grow": 0, "lr": s.train_lr, "idle_tail": s.idle_tail, "seed": train_seed}), horizon(n, s)),
                             resumable: true,
                             est_secs: micro_batches(ft as f64, ft, Some(0))
                                 * batch as f64
@@ -548,6 +562,7 @@ fn build_plan(s: &Sizes) -> Vec<Stage> {
                                 steps: ft,
                                 grow: Some(0),
                                 first: None,
+                                horizon: horizon(n, s),
                                 init_from: Some(policy),
                             },
                         });
@@ -865,7 +880,7 @@ fn run_job(st: &Stage, dir: &Path, dirs: &[PathBuf], s: &Sizes) -> Result<Value>
             crate::dlp::encode(verb_args("encode", &argv)?)?;
             Ok(json!({"command": command("encode", &argv)}))
         }
-        Job::Train { data, dlp, method, train_seed, steps, grow, first, init_from } => {
+        Job::Train { data, dlp, method, train_seed, steps, grow, first, horizon, init_from } => {
             let mut argv = strs(&[
                 "--data",
                 &dirs[*data].display().to_string(),
@@ -905,7 +920,7 @@ fn run_job(st: &Stage, dir: &Path, dirs: &[PathBuf], s: &Sizes) -> Result<Value>
             if let Some(t) = s.idle_tail {
                 argv.extend(strs(&["--idle-tail", &t.to_string()]));
             }
-            if let Some(h) = s.horizon {
+            if let Some(h) = horizon {
                 argv.extend(strs(&["--horizon", &h.to_string()]));
             }
             let t0 = Instant::now();
@@ -1531,16 +1546,18 @@ mod tests {
 
     #[test]
     fn windows_count_the_kept_particles() {
-        // At each of the 5 horizon steps: an action token and two views of K particles.
+        // At each of the H horizon steps: an action token and two views of K particles.
         let q = sizes(Preset::Quick);
         let one = env_cfg(Task::PushCube, 1, &q);
         let two = env_cfg(Task::PushCube, 2, &q);
-        assert_eq!(tokens(Method::Dlp, &one, &q), 125.0);
+        // Quick's horizon is 3 for 1 cube, 5 for 2.
+        assert_eq!(tokens(Method::Dlp, &one, &q), 75.0);
         assert_eq!(tokens(Method::Dlp, &two, &q), 165.0);
         assert_eq!(tokens(Method::Gt, &two, &q), 20.0);
         let mut all = q.clone();
         all.first = None;
-        assert_eq!(tokens(Method::Dlp, &one, &all), 245.0);
+        assert_eq!(tokens(Method::Dlp, &one, &all), 147.0);
+        assert_eq!(tokens(Method::Dlp, &two, &all), 245.0);
         // Sizes by object count: the last entry holds for more objects.
         let first = q.first.as_ref().expect("quick keeps the first particles");
         assert_eq!((first.at(1), first.at(2), first.at(6)), (12, 16, 16));
@@ -1553,12 +1570,21 @@ mod tests {
             })
             .collect();
         assert_eq!(firsts, vec![Some(12), None, Some(16), None]);
+        let horizons: Vec<Option<usize>> = build_plan(&q)
+            .iter()
+            .filter_map(|st| match st.job {
+                Job::Train { horizon, .. } => Some(horizon),
+                _ => None,
+            })
+            .collect();
+        assert_eq!(horizons, vec![Some(3), Some(3), Some(5), Some(5)]);
     }
 
     #[test]
     fn a_horizon_changes_the_policy_stages_and_what_follows_them_only() {
         let q = sizes(Preset::Quick);
-        let h3 = Sizes { horizon: Some(3), ..q.clone() };
+        let q = Sizes { horizon: None, ..q };
+        let h3 = Sizes { horizon: Some(PerCount(&[3])), ..q.clone() };
         let one = env_cfg(Task::PushCube, 1, &q);
         assert_eq!((tokens(Method::Dlp, &one, &q), tokens(Method::Dlp, &one, &h3)), (125.0, 75.0));
         let (a, b) = (build_plan(&q), build_plan(&h3));
@@ -1632,20 +1658,24 @@ mod tests {
         let dir = tmp.path();
         let s = sizes(Preset::Quick);
         let plan = build_plan(&s);
-        let policy = plan.iter().find(|st| st.kind == "policy").expect("a policy stage");
+        let policy = plan
+            .iter()
+            .find(|st| st.label == "dlp-push-cube-2-seed0")
+            .expect("the 2-cube policy stage");
         let dlp = plan.iter().find(|st| st.kind == "dlp").expect("a DLP stage");
         // Nothing there yet: not finished, nothing done.
         assert!(read_record(dir).expect("no record").is_none());
         assert_eq!((progress(policy, dir, &s), progress(dlp, dir, &s)), (0.0, 0.0));
-        // A policy checkpoint at step 7,000 of 28,000, a DLP one half way. The policy steps
+        // A policy checkpoint at step 7,000 of 28,000, a DLP one after the first of 3 epochs. The policy steps
         // cost two micro-batches up to step 6,000 and four after it, so 7,000 steps are
         // 2·6,000 + 4·1,000 of the 2·6,000 + 4·22,000 micro-batches.
-        assert_eq!((s.train_steps.at(1), s.train_grow), (28_000, Some(6_000)));
+        assert_eq!((s.train_steps.at(2), s.train_grow), (28_000, Some(6_000)));
         std::fs::write(dir.join("trainer.json"), br#"{"step": 7000}"#).expect("write");
         std::fs::create_dir_all(dir.join("checkpoint")).expect("mkdir");
-        std::fs::write(dir.join("checkpoint/trainer.json"), br#"{"epoch": 3}"#).expect("write");
+        std::fs::write(dir.join("checkpoint/trainer.json"), br#"{"epoch": 1}"#).expect("write");
         assert!((progress(policy, dir, &s) - 0.16).abs() < 1e-12);
-        assert_eq!(progress(dlp, dir, &s), 0.5);
+        assert_eq!(s.dlp_epochs, 3);
+        assert_eq!(progress(dlp, dir, &s), 1.0 / 3.0);
         assert_eq!(train_work(28_000.0, 28_000, None), 1.0);
         assert_eq!(train_work(7_000.0, 28_000, None), 0.25);
         assert_eq!(progress(&plan[0], dir, &s), 0.0, "an image stage has no checkpoint");
