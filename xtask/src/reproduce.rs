@@ -191,11 +191,12 @@ fn sizes(p: Preset) -> Sizes {
         },
         // The settings measured to work on this 2-core machine (docs/ARCHITECTURE.md, "From
         // pixels"): the DLP of `runs/dlp-app3` (random images of 3–6 cubes, with a 500 +
-        // 1,500-step schedule; 3 epochs since December 22, inside the DLP issue's 60-minute
-        // budget on the AVX2 host, where 6 took 110 min; validation PSNR after epochs 0–5 on the
-        // AVX-512 host 17.8 / 23.4 / 25.9 / 26.0 / 26.9 / 25.5 dB), 2,000 demonstrations, and a cpu-net policy on each
-        // view's first 12 / 16 particles with micro-batch 16, lr 6e-4 and idle tail 3, twice the
-        // windows per step from step 6,000, 28,000 steps (on 1-cube ground truth: 0.979 / 0.958;
+        // 1,500-step schedule; 3 epochs since December 22, half the 110 min that 6 took on the
+        // AVX2 host the presets were sized on, 82 min on a 2.0 GHz AVX2 host; validation PSNR
+        // after epochs 0–5 on the AVX-512 host 17.8 / 23.4 / 25.9 / 26.0 / 26.9 / 25.5 dB), 2,000
+        // demonstrations, and a cpu-net policy on each view's first 12 / 16 particles with
+        // micro-batch 16, lr 6e-4 and idle tail 3, twice the windows per step from step 6,000,
+        // 28,000 steps (on 1-cube ground truth: 0.979 / 0.958;
         // at 20,000 steps only 0.906 / 0.875, and from pixels 0.82–0.84 with growth from 12,000).
         // 1 cube from pixels on 500 demonstrations gave 0.865 / 0.823 at 26,000 steps, on 2,000
         // 0.927 / 0.833 ("Thirteenth session"), so both counts get 2,000. That 1-cube policy
@@ -520,11 +521,12 @@ fn build_plan(s: &Sizes) -> Vec<Stage> {
                     Method::Dlp => s.first.as_ref().map(|f| f.at(n)),
                     Method::Gt => None,
                 };
+                let horizon = horizon(n, s);
                 for seed in 0..s.seeds {
                     st.push(Stage {
                         kind: "policy",
                         label: format!("{}-{}-seed{seed}", method.key(), env_label(c)),
-                        config: with_horizon(json!({"data": hash_of(&st, data), "dlp": (method == Method::Dlp).then(|| dlp.map(|d| hash_of(&st, d))), "method": method, "net": format!("{:?}", s.net), "defaults": crate::policy::train_defaults(s.net), "steps": steps, "batch": s.train_batch, "grow": s.train_grow, "first": first, "lr": s.train_lr, "idle_tail": s.idle_tail, "seed": 42 + seed}), horizon(n, s)),
+                        config: with_horizon(json!({"data": hash_of(&st, data), "dlp": (method == Method::Dlp).then(|| dlp.map(|d| hash_of(&st, d))), "method": method, "net": format!("{:?}", s.net), "defaults": crate::policy::train_defaults(s.net), "steps": steps, "batch": s.train_batch, "grow": s.train_grow, "first": first, "lr": s.train_lr, "idle_tail": s.idle_tail, "seed": 42 + seed}), horizon),
                         resumable: true,
                         est_secs: windows * tok * per_tok,
                         job: Job::Train {
@@ -535,7 +537,7 @@ fn build_plan(s: &Sizes) -> Vec<Stage> {
                             steps,
                             grow: s.train_grow,
                             first,
-                            horizon: horizon(n, s),
+                            horizon,
                             init_from: None,
                         },
                     });
@@ -549,7 +551,7 @@ fn build_plan(s: &Sizes) -> Vec<Stage> {
                         st.push(Stage {
                             kind: "policy",
                             label: format!("{}-{}-seed{seed}-all", method.key(), env_label(c)),
-                            config: with_horizon(json!({"from": hash_of(&st, policy), "data": hash_of(&st, data), "dlp": dlp.map(|d| hash_of(&st, d)), "steps": ft, "batch": s.train_batch, "grow": 0, "lr": s.train_lr, "idle_tail": s.idle_tail, "seed": train_seed}), horizon(n, s)),
+                            config: with_horizon(json!({"from": hash_of(&st, policy), "data": hash_of(&st, data), "dlp": dlp.map(|d| hash_of(&st, d)), "steps": ft, "batch": s.train_batch, "grow": 0, "lr": s.train_lr, "idle_tail": s.idle_tail, "seed": train_seed}), horizon),
                             resumable: true,
                             est_secs: micro_batches(ft as f64, ft, Some(0))
                                 * batch as f64
@@ -562,7 +564,7 @@ fn build_plan(s: &Sizes) -> Vec<Stage> {
                                 steps: ft,
                                 grow: Some(0),
                                 first: None,
-                                horizon: horizon(n, s),
+                                horizon,
                                 init_from: Some(policy),
                             },
                         });
