@@ -1563,22 +1563,16 @@ mod tests {
         // Sizes by object count: the last entry holds for more objects.
         let first = q.first.as_ref().expect("quick keeps the first particles");
         assert_eq!((first.at(1), first.at(2), first.at(6)), (12, 16, 16));
-        // The quick plan trains each count on its own K, then goes on on all particles.
-        let firsts: Vec<Option<usize>> = build_plan(&q)
+        // The quick plan trains each count on its own K, then goes on on all particles, both at
+        // the count's horizon.
+        let (firsts, horizons): (Vec<Option<usize>>, Vec<Option<usize>>) = build_plan(&q)
             .iter()
             .filter_map(|st| match st.job {
-                Job::Train { first, .. } => Some(first),
+                Job::Train { first, horizon, .. } => Some((first, horizon)),
                 _ => None,
             })
-            .collect();
+            .unzip();
         assert_eq!(firsts, vec![Some(12), None, Some(16), None]);
-        let horizons: Vec<Option<usize>> = build_plan(&q)
-            .iter()
-            .filter_map(|st| match st.job {
-                Job::Train { horizon, .. } => Some(horizon),
-                _ => None,
-            })
-            .collect();
         assert_eq!(horizons, vec![Some(3), Some(3), Some(5), Some(5)]);
     }
 
@@ -1668,9 +1662,9 @@ mod tests {
         // Nothing there yet: not finished, nothing done.
         assert!(read_record(dir).expect("no record").is_none());
         assert_eq!((progress(policy, dir, &s), progress(dlp, dir, &s)), (0.0, 0.0));
-        // A policy checkpoint at step 7,000 of 28,000, a DLP one after the first of 3 epochs. The policy steps
-        // cost two micro-batches up to step 6,000 and four after it, so 7,000 steps are
-        // 2·6,000 + 4·1,000 of the 2·6,000 + 4·22,000 micro-batches.
+        // A policy checkpoint at step 7,000 of 28,000, a DLP one after the first of 3 epochs.
+        // The policy steps cost two micro-batches up to step 6,000 and four after it, so 7,000
+        // steps are 2·6,000 + 4·1,000 of the 2·6,000 + 4·22,000 micro-batches.
         assert_eq!((s.train_steps.at(2), s.train_grow), (28_000, Some(6_000)));
         std::fs::write(dir.join("trainer.json"), br#"{"step": 7000}"#).expect("write");
         std::fs::create_dir_all(dir.join("checkpoint")).expect("mkdir");
