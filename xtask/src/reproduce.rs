@@ -208,6 +208,12 @@ fn sizes(p: Preset) -> Sizes {
         // H = 5 0.635 at 16,000; from pixels the first-action error falls as fast per step,
         // at 0.6 of the step's cost), for 10,000 + 4,000 steps; 2 cubes keep H = 5 (at H = 3
         // ground truth gave 0.698 / 0.708 at 30,000 steps against 0.865; "Twentieth session").
+        // Since the twenty-second session the 2-cube policy trains 8,000 steps and has no
+        // second stage: the preset is held to the 1-cube bar only, and its 28,000 + 8,000 steps
+        // were estimated at 15.4 h on a 2.0 GHz AVX2 host, so the run could not finish. It now
+        // reports what 8,000 steps give on 2 cubes, which is expected to be little (2-cube ground
+        // truth gave 0.052 at 10,000 steps and 0.177 at 15,000; "More demonstrations and lr
+        // 6e-4"); the 2-cube pixel bar is a separate `train` run of the old recipe.
         Preset::Quick => Sizes {
             tasks: vec![Task::PushCube],
             objects: vec![1, 2],
@@ -224,11 +230,11 @@ fn sizes(p: Preset) -> Sizes {
             dlp_schedule: Some((500, 1500)),
             demos: PerCount(&[2000]),
             net: NetPreset::Cpu,
-            train_steps: PerCount(&[10_000, 28_000]),
+            train_steps: PerCount(&[10_000, 8_000]),
             train_batch: Some(16),
             train_grow: Some(6_000),
             first: Some(PerCount(&[12, 16])),
-            finetune_all: Some(PerCount(&[4_000, 8_000])),
+            finetune_all: Some(PerCount(&[4_000, 0])),
             train_lr: Some(6e-4),
             idle_tail: Some(3),
             horizon: Some(PerCount(&[3, 5])),
@@ -1563,8 +1569,8 @@ mod tests {
         // Sizes by object count: the last entry holds for more objects.
         let first = q.first.as_ref().expect("quick keeps the first particles");
         assert_eq!((first.at(1), first.at(2), first.at(6)), (12, 16, 16));
-        // The quick plan trains each count on its own K, then goes on on all particles, both at
-        // the count's horizon.
+        // The quick plan trains each count on its own K at the count's horizon; 1 cube then goes
+        // on on all particles, 2 cubes have no second stage.
         let (firsts, horizons): (Vec<Option<usize>>, Vec<Option<usize>>) = build_plan(&q)
             .iter()
             .filter_map(|st| match st.job {
@@ -1572,8 +1578,8 @@ mod tests {
                 _ => None,
             })
             .unzip();
-        assert_eq!(firsts, vec![Some(12), None, Some(16), None]);
-        assert_eq!(horizons, vec![Some(3), Some(3), Some(5), Some(5)]);
+        assert_eq!(firsts, vec![Some(12), None, Some(16)]);
+        assert_eq!(horizons, vec![Some(3), Some(3), Some(5)]);
     }
 
     #[test]
@@ -1662,14 +1668,14 @@ mod tests {
         // Nothing there yet: not finished, nothing done.
         assert!(read_record(dir).expect("no record").is_none());
         assert_eq!((progress(policy, dir, &s), progress(dlp, dir, &s)), (0.0, 0.0));
-        // A policy checkpoint at step 7,000 of 28,000, a DLP one after the first of 3 epochs.
+        // A policy checkpoint at step 7,000 of 8,000, a DLP one after the first of 3 epochs.
         // The policy steps cost two micro-batches up to step 6,000 and four after it, so 7,000
-        // steps are 2·6,000 + 4·1,000 of the 2·6,000 + 4·22,000 micro-batches.
-        assert_eq!((s.train_steps.at(2), s.train_grow), (28_000, Some(6_000)));
+        // steps are 2·6,000 + 4·1,000 of the 2·6,000 + 4·2,000 micro-batches.
+        assert_eq!((s.train_steps.at(2), s.train_grow), (8_000, Some(6_000)));
         std::fs::write(dir.join("trainer.json"), br#"{"step": 7000}"#).expect("write");
         std::fs::create_dir_all(dir.join("checkpoint")).expect("mkdir");
         std::fs::write(dir.join("checkpoint/trainer.json"), br#"{"epoch": 1}"#).expect("write");
-        assert!((progress(policy, dir, &s) - 0.16).abs() < 1e-12);
+        assert!((progress(policy, dir, &s) - 0.8).abs() < 1e-12);
         assert_eq!(s.dlp_epochs, 3);
         assert_eq!(progress(dlp, dir, &s), 1.0 / 3.0);
         assert_eq!(train_work(28_000.0, 28_000, None), 1.0);
