@@ -208,6 +208,9 @@ fn sizes(p: Preset) -> Sizes {
         // H = 5 0.635 at 16,000; from pixels the first-action error falls as fast per step,
         // at 0.6 of the step's cost), for 10,000 + 4,000 steps; 2 cubes keep H = 5 (at H = 3
         // ground truth gave 0.698 / 0.708 at 30,000 steps against 0.865; "Twentieth session").
+        // From pixels that 1-cube policy gave 0.323 at 10,000 steps (seed 0; 0.094 at 5,000),
+        // so since the twenty-second session it trains 20,000 steps and then 8,000 on all 24
+        // particles (the steps that took the 28,000-step H = 5 policy to 0.938 / 0.917).
         // Since the twenty-second session the 2-cube policy trains 8,000 steps and has no
         // second stage: the preset is held to the 1-cube bar only, and its 28,000 + 8,000 steps
         // were estimated at 15.4 h on a 2.0 GHz AVX2 host, so the run could not finish. It now
@@ -230,11 +233,11 @@ fn sizes(p: Preset) -> Sizes {
             dlp_schedule: Some((500, 1500)),
             demos: PerCount(&[2000]),
             net: NetPreset::Cpu,
-            train_steps: PerCount(&[10_000, 8_000]),
+            train_steps: PerCount(&[20_000, 8_000]),
             train_batch: Some(16),
             train_grow: Some(6_000),
             first: Some(PerCount(&[12, 16])),
-            finetune_all: Some(PerCount(&[4_000, 0])),
+            finetune_all: Some(PerCount(&[8_000, 0])),
             train_lr: Some(6e-4),
             idle_tail: Some(3),
             horizon: Some(PerCount(&[3, 5])),
