@@ -210,13 +210,13 @@ fn sizes(p: Preset) -> Sizes {
         // ground truth gave 0.698 / 0.708 at 30,000 steps against 0.865; "Twentieth session").
         // From pixels that 1-cube policy gave 0.323 at 10,000 steps (seed 0; 0.094 at 5,000),
         // so since the twenty-second session it trains 20,000 steps and then 8,000 on all 24
-        // particles (the steps that took the 28,000-step H = 5 policy to 0.938 / 0.917).
-        // Since the twenty-second session the 2-cube policy trains 8,000 steps and has no
-        // second stage: the preset is held to the 1-cube bar only, and its 28,000 + 8,000 steps
-        // were estimated at 15.4 h on a 2.0 GHz AVX2 host, so the run could not finish. It now
-        // reports what 8,000 steps give on 2 cubes, which is expected to be little (2-cube ground
-        // truth gave 0.052 at 10,000 steps and 0.177 at 15,000; "More demonstrations and lr
-        // 6e-4"); the 2-cube pixel bar is a separate `train` run of the old recipe.
+        // particles (the steps that took the 28,000-step H = 5 policy to 0.938 / 0.917), and
+        // the 2-cube policy trains 8,000 steps with no second stage: the preset is held to the
+        // 1-cube bar only, and the old 2-cube recipe (28,000 + 8,000 steps) was estimated at
+        // 15.4 h on a 2.0 GHz AVX2 host, so the run could not finish. 8,000 steps are expected
+        // to give little on 2 cubes (2-cube ground truth gave 0.052 at 10,000 steps and 0.177 at
+        // 15,000; "More demonstrations and lr 6e-4"); the 2-cube pixel bar is a `train` run of
+        // the old recipe of its own.
         Preset::Quick => Sizes {
             tasks: vec![Task::PushCube],
             objects: vec![1, 2],
