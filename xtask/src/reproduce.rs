@@ -216,7 +216,10 @@ fn sizes(p: Preset) -> Sizes {
         // 15.4 h on a 2.0 GHz AVX2 host, so the run could not finish. 8,000 steps are expected
         // to give little on 2 cubes (2-cube ground truth gave 0.052 at 10,000 steps and 0.177 at
         // 15,000; "More demonstrations and lr 6e-4"); the 2-cube pixel bar is a `train` run of
-        // the old recipe of its own.
+        // the old recipe of its own. Since the twenty-third session the 2-cube policy trains
+        // 4,000 steps on 1,000 demonstrations (8,000 on 2,000 were estimated at 2.9 h with their
+        // particles here, more than a session's time after the 1-cube stages): the 2-cube row of
+        // the quick report checks the pipeline, not quality.
         Preset::Quick => Sizes {
             tasks: vec![Task::PushCube],
             objects: vec![1, 2],
@@ -231,9 +234,9 @@ fn sizes(p: Preset) -> Sizes {
             dlp_epochs: 3,
             dlp_batch: None,
             dlp_schedule: Some((500, 1500)),
-            demos: PerCount(&[2000]),
+            demos: PerCount(&[2000, 1000]),
             net: NetPreset::Cpu,
-            train_steps: PerCount(&[20_000, 8_000]),
+            train_steps: PerCount(&[20_000, 4_000]),
             train_batch: Some(16),
             train_grow: Some(6_000),
             first: Some(PerCount(&[12, 16])),
@@ -1671,14 +1674,16 @@ mod tests {
         // Nothing there yet: not finished, nothing done.
         assert!(read_record(dir).expect("no record").is_none());
         assert_eq!((progress(policy, dir, &s), progress(dlp, dir, &s)), (0.0, 0.0));
-        // A policy checkpoint at step 7,000 of 8,000, a DLP one after the first of 3 epochs.
-        // The policy steps cost two micro-batches up to step 6,000 and four after it, so 7,000
-        // steps are 2·6,000 + 4·1,000 of the 2·6,000 + 4·2,000 micro-batches.
-        assert_eq!((s.train_steps.at(2), s.train_grow), (8_000, Some(6_000)));
-        std::fs::write(dir.join("trainer.json"), br#"{"step": 7000}"#).expect("write");
+        // A policy checkpoint at step 3,000 of 4,000 (before the growth at 6,000), a DLP one
+        // after the first of 3 epochs.
+        assert_eq!((s.train_steps.at(2), s.train_grow), (4_000, Some(6_000)));
+        std::fs::write(dir.join("trainer.json"), br#"{"step": 3000}"#).expect("write");
         std::fs::create_dir_all(dir.join("checkpoint")).expect("mkdir");
         std::fs::write(dir.join("checkpoint/trainer.json"), br#"{"epoch": 1}"#).expect("write");
-        assert!((progress(policy, dir, &s) - 0.8).abs() < 1e-12);
+        assert!((progress(policy, dir, &s) - 0.75).abs() < 1e-12);
+        // Steps cost two micro-batches up to the growth and four after it, so 7,000 of 8,000
+        // steps growing at 6,000 are 2·6,000 + 4·1,000 of the 2·6,000 + 4·2,000 micro-batches.
+        assert!((train_work(7_000.0, 8_000, Some(6_000)) - 0.8).abs() < 1e-12);
         assert_eq!(s.dlp_epochs, 3);
         assert_eq!(progress(dlp, dir, &s), 1.0 / 3.0);
         assert_eq!(train_work(28_000.0, 28_000, None), 1.0);
