@@ -217,7 +217,7 @@ fn sizes(p: Preset) -> Sizes {
         // to give little on 2 cubes (2-cube ground truth gave 0.052 at 10,000 steps and 0.177 at
         // 15,000; "More demonstrations and lr 6e-4"); the 2-cube pixel bar is a `train` run of
         // the old recipe of its own. Since the twenty-third session the 2-cube policy trains
-        // 4,000 steps on 1,000 demonstrations (8,000 on 2,000 were estimated at 2.9 h with their
+        // 4,000 steps on 1,000 demonstrations (8,000 on 2,000 were estimated at 2.8 h with their
         // particles here, more than a session's time after the 1-cube stages): the 2-cube row of
         // the quick report checks the pipeline, not quality.
         Preset::Quick => Sizes {
