@@ -1681,9 +1681,13 @@ mod tests {
         std::fs::create_dir_all(dir.join("checkpoint")).expect("mkdir");
         std::fs::write(dir.join("checkpoint/trainer.json"), br#"{"epoch": 1}"#).expect("write");
         assert!((progress(policy, dir, &s) - 0.75).abs() < 1e-12);
-        // Steps cost two micro-batches up to the growth and four after it, so 7,000 of 8,000
-        // steps growing at 6,000 are 2·6,000 + 4·1,000 of the 2·6,000 + 4·2,000 micro-batches.
-        assert!((train_work(7_000.0, 8_000, Some(6_000)) - 0.8).abs() < 1e-12);
+        // Steps cost two micro-batches up to the growth and four after it, so the 1-cube
+        // policy's checkpoint at step 13,000 of 20,000 is 2·6,000 + 4·7,000 of its
+        // 2·6,000 + 4·14,000 micro-batches.
+        let one = plan.iter().find(|st| st.label == "dlp-push-cube-1-seed0").expect("1 cube");
+        assert!(matches!(one.job, Job::Train { steps: 20_000, grow: Some(6_000), .. }));
+        std::fs::write(dir.join("trainer.json"), br#"{"step": 13000}"#).expect("write");
+        assert!((progress(one, dir, &s) - 40_000.0 / 68_000.0).abs() < 1e-12);
         assert_eq!(s.dlp_epochs, 3);
         assert_eq!(progress(dlp, dir, &s), 1.0 / 3.0);
         assert_eq!(train_work(28_000.0, 28_000, None), 1.0);
