@@ -189,17 +189,37 @@ fn sizes(p: Preset) -> Sizes {
             ddim: Some(2),
             gifs: 1,
         },
-        // Sized to finish in one sitting on this 2-core machine (docs/ARCHITECTURE.md,
-        // "Presets" and "Twenty-sixth session"). Until December 23 the quick run used the DLP of
-        // `runs/dlp-app3` (24 particles, trained on 3–6 cubes) and needed 4.3 h (2.6 GHz
-        // AVX-512) to 9 h (2.0 GHz AVX2), more than a session: its 1-cube policy learned slowly
-        // from 24 particles (0.323 at 10,000 steps, 0.750 at 20,000, 0.938 / 0.917 after
-        // 28,000 + 8,000 at H = 5). Since then the DLP has 8 particles (`cpu-few`) and trains on
-        // random images of the 1 and 2 cubes the run evaluates (150 episodes each, 2 epochs,
-        // 250 warm-up + 750 noisy steps of its 1,912), and each policy reads all 8 particles of
-        // both views: 1 cube 16,000 steps at horizon 3 on 1,000 demonstrations, twice the
-        // windows per step from step 8,000; 2 cubes 1,500 steps at horizon 5 on 300, a row that
-        // checks the pipeline, not quality.
+        // The settings measured to work on this 2-core machine (docs/ARCHITECTURE.md, "From
+        // pixels"): the DLP of `runs/dlp-app3` (random images of 3–6 cubes, with a 500 +
+        // 1,500-step schedule; 3 epochs since December 22, half the 110 min that 6 took on the
+        // AVX2 host the presets were sized on, 82 min on a 2.0 GHz AVX2 host; validation PSNR
+        // after epochs 0–5 on the AVX-512 host 17.8 / 23.4 / 25.9 / 26.0 / 26.9 / 25.5 dB), 2,000
+        // demonstrations, and a cpu-net policy on each view's first 12 / 16 particles with
+        // micro-batch 16, lr 6e-4 and idle tail 3, twice the windows per step from step 6,000,
+        // 28,000 steps (on 1-cube ground truth: 0.979 / 0.958;
+        // at 20,000 steps only 0.906 / 0.875, and from pixels 0.82–0.84 with growth from 12,000).
+        // 1 cube from pixels on 500 demonstrations gave 0.865 / 0.823 at 26,000 steps, on 2,000
+        // 0.927 / 0.833 ("Thirteenth session"), so both counts get 2,000. That 1-cube policy
+        // gave 0.823 / 0.833 here, 0.833 / 0.802 after 4,000 more steps, and 0.875 / 0.917 after
+        // 4,000 steps on all 24 particles from it instead (0.885 / 0.927 at 5,500; ground truth
+        // on the same demonstrations: 1.000 / 1.000), so each policy goes on for 8,000 steps on
+        // all particles ("Seventeenth session"). Since December 22 (twenty-first session) 1 cube
+        // trains at horizon 3 (1-cube ground truth at H = 3: 0.958 / 0.927 at 12,000 steps, at
+        // H = 5 0.635 at 16,000; from pixels the first-action error falls as fast per step,
+        // at 0.6 of the step's cost), for 10,000 + 4,000 steps; 2 cubes keep H = 5 (at H = 3
+        // ground truth gave 0.698 / 0.708 at 30,000 steps against 0.865; "Twentieth session").
+        // From pixels that 1-cube policy gave 0.323 at 10,000 steps (seed 0; 0.094 at 5,000),
+        // so since the twenty-second session it trains 20,000 steps and then 8,000 on all 24
+        // particles (the steps that took the 28,000-step H = 5 policy to 0.938 / 0.917), and
+        // the 2-cube policy trains 8,000 steps with no second stage: the preset is held to the
+        // 1-cube bar only, and the old 2-cube recipe (28,000 + 8,000 steps) was estimated at
+        // 15.4 h on a 2.0 GHz AVX2 host, so the run could not finish. 8,000 steps are expected
+        // to give little on 2 cubes (2-cube ground truth gave 0.052 at 10,000 steps and 0.177 at
+        // 15,000; "More demonstrations and lr 6e-4"); the 2-cube pixel bar is a `train` run of
+        // the old recipe of its own. Since the twenty-third session the 2-cube policy trains
+        // 4,000 steps on 1,000 demonstrations (8,000 on 2,000 were estimated at 2.8 h with their
+        // particles here, more than a session's time after the 1-cube stages): the 2-cube row of
+        // the quick report checks the pipeline, not quality.
         Preset::Quick => Sizes {
             tasks: vec![Task::PushCube],
             objects: vec![1, 2],
@@ -207,20 +227,20 @@ fn sizes(p: Preset) -> Sizes {
             seeds: 1,
             episode_len: None,
             image_res: 64,
-            random_objects: Some(vec![1, 2]),
+            random_objects: Some(vec![3, 4, 5, 6]),
             random_episode_len: Some(30),
-            random_episodes: 150,
-            dlp_preset: "cpu-few",
-            dlp_epochs: 2,
+            random_episodes: 100,
+            dlp_preset: "cpu",
+            dlp_epochs: 3,
             dlp_batch: None,
-            dlp_schedule: Some((250, 750)),
-            demos: PerCount(&[1000, 300]),
+            dlp_schedule: Some((500, 1500)),
+            demos: PerCount(&[2000, 1000]),
             net: NetPreset::Cpu,
-            train_steps: PerCount(&[16_000, 1_500]),
+            train_steps: PerCount(&[20_000, 4_000]),
             train_batch: Some(16),
-            train_grow: Some(8_000),
-            first: None,
-            finetune_all: None,
+            train_grow: Some(6_000),
+            first: Some(PerCount(&[12, 16])),
+            finetune_all: Some(PerCount(&[8_000, 0])),
             train_lr: Some(6e-4),
             idle_tail: Some(3),
             horizon: Some(PerCount(&[3, 5])),
@@ -1544,21 +1564,19 @@ mod tests {
         let q = sizes(Preset::Quick);
         let one = env_cfg(Task::PushCube, 1, &q);
         let two = env_cfg(Task::PushCube, 2, &q);
-        // Quick reads all 8 particles of its DLP, at horizon 3 for 1 cube and 5 for 2.
-        assert!(q.first.is_none());
-        assert_eq!(tokens(Method::Dlp, &one, &q), 51.0);
-        assert_eq!(tokens(Method::Dlp, &two, &q), 85.0);
+        // Quick's horizon is 3 for 1 cube, 5 for 2.
+        assert_eq!(tokens(Method::Dlp, &one, &q), 75.0);
+        assert_eq!(tokens(Method::Dlp, &two, &q), 165.0);
         assert_eq!(tokens(Method::Gt, &two, &q), 20.0);
-        // The first K of them by object count (the last entry for more objects), at most M.
-        let firsts = Sizes { first: Some(PerCount(&[4, 12])), ..q.clone() };
-        assert_eq!(tokens(Method::Dlp, &one, &firsts), 27.0);
-        assert_eq!(tokens(Method::Dlp, &two, &firsts), 85.0);
-        let first = firsts.first.as_ref().expect("set");
-        assert_eq!((first.at(1), first.at(2), first.at(6)), (4, 12, 12));
-        // The 24 particles of the cpu preset at the original's horizon 5.
-        let cpu = Sizes { dlp_preset: "cpu", horizon: None, ..q.clone() };
-        assert_eq!(tokens(Method::Dlp, &one, &cpu), 245.0);
-        // Each count trains at its own horizon, with no second stage on all particles.
+        let mut all = q.clone();
+        all.first = None;
+        assert_eq!(tokens(Method::Dlp, &one, &all), 147.0);
+        assert_eq!(tokens(Method::Dlp, &two, &all), 245.0);
+        // Sizes by object count: the last entry holds for more objects.
+        let first = q.first.as_ref().expect("quick keeps the first particles");
+        assert_eq!((first.at(1), first.at(2), first.at(6)), (12, 16, 16));
+        // The quick plan trains each count on its own K at the count's horizon; 1 cube then goes
+        // on on all particles, 2 cubes have no second stage.
         let (firsts, horizons): (Vec<Option<usize>>, Vec<Option<usize>>) = build_plan(&q)
             .iter()
             .filter_map(|st| match st.job {
@@ -1566,8 +1584,8 @@ mod tests {
                 _ => None,
             })
             .unzip();
-        assert_eq!(firsts, vec![None, None]);
-        assert_eq!(horizons, vec![Some(3), Some(5)]);
+        assert_eq!(firsts, vec![Some(12), None, Some(16)]);
+        assert_eq!(horizons, vec![Some(3), Some(3), Some(5)]);
     }
 
     #[test]
@@ -1576,7 +1594,7 @@ mod tests {
         let q = Sizes { horizon: None, ..q };
         let h3 = Sizes { horizon: Some(PerCount(&[3])), ..q.clone() };
         let one = env_cfg(Task::PushCube, 1, &q);
-        assert_eq!((tokens(Method::Dlp, &one, &q), tokens(Method::Dlp, &one, &h3)), (85.0, 51.0));
+        assert_eq!((tokens(Method::Dlp, &one, &q), tokens(Method::Dlp, &one, &h3)), (125.0, 75.0));
         let (a, b) = (build_plan(&q), build_plan(&h3));
         assert_eq!(a.len(), b.len());
         for (x, y) in a.iter().zip(&b) {
@@ -1656,22 +1674,22 @@ mod tests {
         // Nothing there yet: not finished, nothing done.
         assert!(read_record(dir).expect("no record").is_none());
         assert_eq!((progress(policy, dir, &s), progress(dlp, dir, &s)), (0.0, 0.0));
-        // A policy checkpoint at step 1,125 of 1,500 (before the growth at 8,000), a DLP one
-        // after the first of 2 epochs.
-        assert_eq!((s.train_steps.at(2), s.train_grow), (1_500, Some(8_000)));
-        std::fs::write(dir.join("trainer.json"), br#"{"step": 1125}"#).expect("write");
+        // A policy checkpoint at step 3,000 of 4,000 (before the growth at 6,000), a DLP one
+        // after the first of 3 epochs.
+        assert_eq!((s.train_steps.at(2), s.train_grow), (4_000, Some(6_000)));
+        std::fs::write(dir.join("trainer.json"), br#"{"step": 3000}"#).expect("write");
         std::fs::create_dir_all(dir.join("checkpoint")).expect("mkdir");
         std::fs::write(dir.join("checkpoint/trainer.json"), br#"{"epoch": 1}"#).expect("write");
         assert!((progress(policy, dir, &s) - 0.75).abs() < 1e-12);
         // Steps cost two micro-batches up to the growth and four after it, so the 1-cube
-        // policy's checkpoint at step 12,000 of 16,000 is 2·8,000 + 4·4,000 of its
-        // 2·8,000 + 4·8,000 micro-batches.
+        // policy's checkpoint at step 13,000 of 20,000 is 2·6,000 + 4·7,000 of its
+        // 2·6,000 + 4·14,000 micro-batches.
         let one = plan.iter().find(|st| st.label == "dlp-push-cube-1-seed0").expect("1 cube");
-        assert!(matches!(one.job, Job::Train { steps: 16_000, grow: Some(8_000), .. }));
-        std::fs::write(dir.join("trainer.json"), br#"{"step": 12000}"#).expect("write");
-        assert!((progress(one, dir, &s) - 32_000.0 / 48_000.0).abs() < 1e-12);
-        assert_eq!(s.dlp_epochs, 2);
-        assert_eq!(progress(dlp, dir, &s), 0.5);
+        assert!(matches!(one.job, Job::Train { steps: 20_000, grow: Some(6_000), .. }));
+        std::fs::write(dir.join("trainer.json"), br#"{"step": 13000}"#).expect("write");
+        assert!((progress(one, dir, &s) - 40_000.0 / 68_000.0).abs() < 1e-12);
+        assert_eq!(s.dlp_epochs, 3);
+        assert_eq!(progress(dlp, dir, &s), 1.0 / 3.0);
         assert_eq!(train_work(28_000.0, 28_000, None), 1.0);
         assert_eq!(train_work(7_000.0, 28_000, None), 0.25);
         assert_eq!(progress(&plan[0], dir, &s), 0.0, "an image stage has no checkpoint");
@@ -1705,25 +1723,24 @@ mod tests {
         };
         records[d] = Some(record(plan[d].est_secs / 4.0, false));
         // The first policy: a log of 1,000 steps before the growth in 100 s, then a process
-        // resumed at step 9,000 (its clock restarts, so the pair across it is no interval) that
-        // did 1,000 steps after the growth at 8,000 in 300 s.
+        // resumed at step 7,000 (its clock restarts, so the pair across it is no interval) that
+        // did 1,000 steps after the growth in 300 s.
         let p = plan.iter().position(|st| st.kind == "policy").expect("a policy stage");
         std::fs::create_dir_all(&dirs[p]).expect("mkdir");
-        let log = [(1000, 10.0), (2000, 110.0), (9000, 3.0), (10000, 303.0)]
+        let log = [(1000, 10.0), (2000, 110.0), (7000, 3.0), (8000, 303.0)]
             .map(|(step, secs)| format!(r#"{{"step": {step}, "loss": 0.1, "seconds": {secs}}}"#))
             .join("\n");
         std::fs::write(dirs[p].join("log.jsonl"), log).expect("write");
-        std::fs::write(dirs[p].join("trainer.json"), br#"{"step": 10000}"#).expect("write");
+        std::fs::write(dirs[p].join("trainer.json"), br#"{"step": 8000}"#).expect("write");
         let c = Calibration::measure(&plan, &dirs, &records);
         let Job::Train { steps, .. } = plan[p].job else { unreachable!() };
-        assert_eq!(s.train_grow, Some(8_000));
-        let est = plan[p].est_secs / (2.0 * 8000.0 + 4.0 * (steps as f64 - 8000.0));
+        let est = plan[p].est_secs / (2.0 * 6000.0 + 4.0 * (steps as f64 - 6000.0));
         assert!((c.ratio("policy") - 400.0 / (est * (2.0 * 1000.0 + 4.0 * 1000.0))).abs() < 1e-9);
         assert!((c.ratio("dlp") - 0.25).abs() < 1e-12);
         assert_eq!(c.ratio("eval"), 1.0, "not measured: as estimated");
         let left = c.left(&plan, &dirs, &records, &s);
         assert_eq!(left[d], 0.0, "finished");
-        let done = train_work(10000.0, steps, s.train_grow);
+        let done = train_work(8000.0, steps, s.train_grow);
         assert!((left[p] - plan[p].est_secs * (1.0 - done) * c.ratio("policy")).abs() < 1e-6);
         // The second policy has no log yet: it takes the first one's ratio.
         let p2 = plan.iter().rposition(|st| st.kind == "policy").expect("two policies");

@@ -228,23 +228,12 @@ impl Config {
         }
     }
 
-    /// The CPU preset for scenes of one or two objects (`reproduce --preset quick`): M = 8
-    /// particles from L = 16 proposals instead of 24 from 32. A scene of one or two cubes and
-    /// the arm needs few particles, and every particle is a token of the policy: with 24 the
-    /// policy has to find the cube among some twenty particles on the arm and the table, and
-    /// from pixels it learned slowly (0.323 at 10,000 steps where ground truth gave 0.958 at
-    /// 12,000; docs/ARCHITECTURE.md, "Twenty-sixth session").
-    pub fn cpu_few() -> Self {
-        Self { n_kp_prior: 16, n_kp_enc: 8, ..Self::cpu() }
-    }
-
-    /// A preset by name (`paper`, `cpu`, `cpu-few`).
+    /// A preset by name (`paper`, `cpu`).
     pub fn preset(name: &str) -> Result<Self, String> {
         match name {
             "paper" => Ok(Self::paper()),
             "cpu" => Ok(Self::cpu()),
-            "cpu-few" => Ok(Self::cpu_few()),
-            _ => Err(format!("unknown DLP preset '{name}' (known: paper, cpu, cpu-few)")),
+            _ => Err(format!("unknown DLP preset '{name}' (known: paper, cpu)")),
         }
     }
 
@@ -432,10 +421,6 @@ mod tests {
         assert_eq!(c.glimpse_size, (0.25f64 * 63.0).round() as usize);
         let json = serde_json::to_string(&c).expect("json");
         assert_eq!(serde_json::from_str::<Config>(&json).expect("parse"), c);
-        let f = Config::preset("cpu-few").expect("cpu-few");
-        f.validate().expect("cpu-few");
-        assert_eq!((f.n_kp_prior, f.n_kp_enc, f.particle_dim()), (16, 8, 10));
-        assert_eq!(Config { n_kp_prior: 32, n_kp_enc: 24, ..f }, c);
     }
 
     #[test]
@@ -449,7 +434,7 @@ mod tests {
         let mut c = Config::paper();
         c.glimpse_size = 24;
         assert!(c.validate().expect_err("glimpse").contains("glimpse_size"));
-        assert!(Config::preset("gpu").expect_err("preset").contains("known: paper, cpu, cpu-few"));
+        assert!(Config::preset("gpu").expect_err("preset").contains("known: paper, cpu"));
         let mut c = Config::cpu();
         c.warmup_steps = Some(100);
         assert!(c.validate().expect_err("one of two").contains("together"));
