@@ -523,8 +523,11 @@ fn build_plan(s: &Sizes) -> Vec<Stage> {
                     NetPreset::Paper | NetPreset::PaperLarge => rate::TRAIN_TOKEN_WINDOW_PAPER,
                 };
                 let steps = s.train_steps.at(n);
+                // A training shorter than the growth step never grows (`train` refuses a
+                // `--grow-batch-from` at or past `--steps`).
+                let grow = s.train_grow.filter(|&g| g < steps);
                 let batch = s.train_batch.unwrap_or(32);
-                let windows = micro_batches(steps as f64, steps, s.train_grow) * batch as f64;
+                let windows = micro_batches(steps as f64, steps, grow) * batch as f64;
                 let finetune = match (method, s.finetune_all.as_ref().map(|f| f.at(n))) {
                     (Method::Dlp, Some(f)) if f > 0 && s.first.is_some() => Some(f),
                     _ => None,
@@ -538,7 +541,7 @@ fn build_plan(s: &Sizes) -> Vec<Stage> {
                     st.push(Stage {
                         kind: "policy",
                         label: format!("{}-{}-seed{seed}", method.key(), env_label(c)),
-                        config: with_horizon(json!({"data": hash_of(&st, data), "dlp": (method == Method::Dlp).then(|| dlp.map(|d| hash_of(&st, d))), "method": method, "net": format!("{:?}", s.net), "defaults": crate::policy::train_defaults(s.net), "steps": steps, "batch": s.train_batch, "grow": s.train_grow, "first": first, "lr": s.train_lr, "idle_tail": s.idle_tail, "seed": 42 + seed}), horizon),
+                        config: with_horizon(json!({"data": hash_of(&st, data), "dlp": (method == Method::Dlp).then(|| dlp.map(|d| hash_of(&st, d))), "method": method, "net": format!("{:?}", s.net), "defaults": crate::policy::train_defaults(s.net), "steps": steps, "batch": s.train_batch, "grow": grow, "first": first, "lr": s.train_lr, "idle_tail": s.idle_tail, "seed": 42 + seed}), horizon),
                         resumable: true,
                         est_secs: windows * tok * per_tok,
                         job: Job::Train {
@@ -547,7 +550,7 @@ fn build_plan(s: &Sizes) -> Vec<Stage> {
                             method,
                             train_seed: 42 + seed as u64,
                             steps,
-                            grow: s.train_grow,
+                            grow,
                             first,
                             horizon,
                             init_from: None,
@@ -1606,6 +1609,42 @@ mod tests {
             );
             assert!(x.config.get("horizon").is_none(), "no key without a horizon: the old hashes");
         }
+    }
+
+    #[test]
+    fn every_training_grows_before_its_last_step_or_not_at_all() {
+        // `train` refuses `--grow-batch-from G` unless G < `--steps`: the quick preset's
+        // 2-cube policy (4,000 steps, the preset's growth at 6,000) once stopped a run there.
+        for p in [Preset::Smoke, Preset::Quick, Preset::Cpu, Preset::Paper] {
+            let s = sizes(p);
+            let mut trainings = 0;
+            for st in build_plan(&s) {
+                if let Job::Train { steps, grow, .. } = st.job {
+                    trainings += 1;
+                    assert!(
+                        grow.is_none_or(|g| g < steps),
+                        "{p:?} {}: {grow:?} ≥ {steps}",
+                        st.label
+                    );
+                    assert_eq!(
+                        st.config["grow"].as_u64().map(|g| g as usize),
+                        grow,
+                        "{}",
+                        st.label
+                    );
+                }
+            }
+            assert!(trainings > 0, "{p:?}");
+        }
+        let s = sizes(Preset::Quick);
+        let plan = build_plan(&s);
+        let grow_of = |label: &str| {
+            let st = plan.iter().find(|st| st.label == label).expect(label);
+            let Job::Train { grow, .. } = st.job else { panic!("{label}: a training") };
+            grow
+        };
+        assert_eq!(grow_of("dlp-push-cube-1-seed0"), Some(6_000));
+        assert_eq!(grow_of("dlp-push-cube-2-seed0"), None);
     }
 
     #[test]
