@@ -314,9 +314,13 @@ pub fn train_dlp(a: TrainDlpArgs) -> Result<()> {
     }
     save_all(&trainer)?;
     pb.finish_with_message("done");
-    let mean_ms = step_ms.iter().sum::<f64>() / step_ms.len().max(1) as f64;
+    // No step in this process (a finished run resumed): no rate to print.
+    let rate = match step_ms.len() {
+        0 => "no step this run".to_string(),
+        n => format!("{:.0} ms/step this run", step_ms.iter().sum::<f64>() / n as f64),
+    };
     println!(
-        "trained to epoch {} step {} in {:.1} min ({mean_ms:.0} ms/step this run); best val loss {:?}",
+        "trained to epoch {} step {} in {:.1} min ({rate}); best val loss {:?}",
         trainer.epoch,
         trainer.step,
         t0.elapsed().as_secs_f64() / 60.0,

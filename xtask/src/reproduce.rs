@@ -219,7 +219,11 @@ fn sizes(p: Preset) -> Sizes {
         // the old recipe of its own. Since the twenty-third session the 2-cube policy trains
         // 4,000 steps on 1,000 demonstrations (8,000 on 2,000 were estimated at 2.8 h with their
         // particles here, more than a session's time after the 1-cube stages): the 2-cube row of
-        // the quick report checks the pipeline, not quality.
+        // the quick report checks the pipeline, not quality. Since the twenty-eighth session the
+        // DLP trains 10 epochs (55.9 min on the AMD EPYC host, 2.8 h at the Intel host's rate):
+        // on the held-out images 27.95 dB and 76.5 % of visible cubes within 2 px, against
+        // 25.92 dB and 56.5 % after 3 ("Twenty-seventh session"), for policies that see the
+        // cubes where they are.
         Preset::Quick => Sizes {
             tasks: vec![Task::PushCube],
             objects: vec![1, 2],
@@ -231,7 +235,7 @@ fn sizes(p: Preset) -> Sizes {
             random_episode_len: Some(30),
             random_episodes: 100,
             dlp_preset: "cpu",
-            dlp_epochs: 3,
+            dlp_epochs: 10,
             dlp_batch: None,
             dlp_schedule: Some((500, 1500)),
             demos: PerCount(&[2000, 1000]),
@@ -1714,7 +1718,7 @@ mod tests {
         assert!(read_record(dir).expect("no record").is_none());
         assert_eq!((progress(policy, dir, &s), progress(dlp, dir, &s)), (0.0, 0.0));
         // A policy checkpoint at step 3,000 of 4,000 (before the growth at 6,000), a DLP one
-        // after the first of 3 epochs.
+        // after the first of 10 epochs.
         assert_eq!((s.train_steps.at(2), s.train_grow), (4_000, Some(6_000)));
         std::fs::write(dir.join("trainer.json"), br#"{"step": 3000}"#).expect("write");
         std::fs::create_dir_all(dir.join("checkpoint")).expect("mkdir");
@@ -1727,8 +1731,8 @@ mod tests {
         assert!(matches!(one.job, Job::Train { steps: 20_000, grow: Some(6_000), .. }));
         std::fs::write(dir.join("trainer.json"), br#"{"step": 13000}"#).expect("write");
         assert!((progress(one, dir, &s) - 40_000.0 / 68_000.0).abs() < 1e-12);
-        assert_eq!(s.dlp_epochs, 3);
-        assert_eq!(progress(dlp, dir, &s), 1.0 / 3.0);
+        assert_eq!(s.dlp_epochs, 10);
+        assert_eq!(progress(dlp, dir, &s), 1.0 / 10.0);
         assert_eq!(train_work(28_000.0, 28_000, None), 1.0);
         assert_eq!(train_work(7_000.0, 28_000, None), 0.25);
         assert_eq!(progress(&plan[0], dir, &s), 0.0, "an image stage has no checkpoint");
