@@ -12,6 +12,7 @@ fn collect(dir: &std::path::Path, task: Task, n: usize, episodes: usize) -> Vec<
     rollout::collect_dataset(
         &cfg,
         PolicyKind::Expert,
+        rollout::ActionNoise::NONE,
         episodes,
         3,
         4,
@@ -23,10 +24,18 @@ fn collect(dir: &std::path::Path, task: Task, n: usize, episodes: usize) -> Vec<
     .expect("collect");
     let seeds = rollout::seeds_for(SeedDomain::Demos, 3, episodes);
     let mut recs = Vec::new();
-    rollout::run_episodes(&cfg, PolicyKind::Expert, &seeds, 2, None, |r| {
-        recs.push(r);
-        Ok(())
-    })
+    rollout::run_episodes(
+        &cfg,
+        PolicyKind::Expert,
+        rollout::ActionNoise::NONE,
+        &seeds,
+        2,
+        None,
+        |r| {
+            recs.push(r);
+            Ok(())
+        },
+    )
     .expect("rerun");
     recs
 }
@@ -106,6 +115,7 @@ fn collect_with_images_stores_every_view_of_every_step_and_the_goal() {
     rollout::collect_dataset(
         &cfg,
         PolicyKind::Random,
+        rollout::ActionNoise::NONE,
         3,
         1,
         2,

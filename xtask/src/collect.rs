@@ -4,7 +4,7 @@ use anyhow::{Context, Result, bail};
 use clap::{Args, ValueEnum};
 use ec_data::metrics::MetricsSummary;
 use ec_data::seeds::SeedDomain;
-use ec_sim_push::rollout::{self, Existing, PolicyKind};
+use ec_sim_push::rollout::{self, ActionNoise, Existing, PolicyKind};
 use ec_sim_push::{PushEnvConfig, Task};
 use indicatif::{ProgressBar, ProgressStyle};
 use std::path::PathBuf;
@@ -83,6 +83,11 @@ pub struct CollectArgs {
     /// Which policy acts.
     #[arg(long, value_enum, default_value = "expert")]
     pub policy: PolicyName,
+    /// PushCube/PushT expert only: standard deviation of Gaussian noise added to the x and y
+    /// of every *executed* action, the expert's clean action being recorded (DART), so the
+    /// demonstrations show recoveries from states off the expert's own path. 0 = none.
+    #[arg(long, default_value_t = 0.0)]
+    pub action_noise: f32,
     /// Also render the two camera views (front, side) of every observation and of the goal at
     /// this square resolution (128 in the paper, 64 for CPU presets).
     #[arg(long)]
@@ -134,6 +139,12 @@ pub fn collect(a: CollectArgs) -> Result<()> {
         PolicyName::Expert => PolicyKind::Expert,
         PolicyName::Random => PolicyKind::Random,
     };
+    let noise = ActionNoise::new(a.action_noise).context("--action-noise")?;
+    if noise.sigma > 0.0 && policy != PolicyKind::Expert {
+        bail!(
+            "--action-noise applies to the expert's actions; it cannot be used with --policy random"
+        );
+    }
     let pb = bar(
         a.episodes,
         &format!("collect {} {}×{}", policy.name(), cfg.task.name(), cfg.num_objects),
@@ -143,6 +154,7 @@ pub fn collect(a: CollectArgs) -> Result<()> {
     let summary = rollout::collect_dataset(
         &cfg,
         policy,
+        noise,
         a.episodes,
         a.seed,
         a.batch,
@@ -199,11 +211,19 @@ pub fn expert_eval(a: ExpertEvalArgs) -> Result<()> {
     }
     let mut metrics = Vec::with_capacity(a.episodes);
     let t0 = Instant::now();
-    rollout::run_episodes(&cfg, PolicyKind::Expert, &seeds, a.batch, None, |r| {
-        metrics.push(r.metrics);
-        pb.set_position(metrics.len() as u64);
-        Ok(())
-    })?;
+    rollout::run_episodes(
+        &cfg,
+        PolicyKind::Expert,
+        ActionNoise::NONE,
+        &seeds,
+        a.batch,
+        None,
+        |r| {
+            metrics.push(r.metrics);
+            pb.set_position(metrics.len() as u64);
+            Ok(())
+        },
+    )?;
     pb.finish_and_clear();
     let secs = t0.elapsed().as_secs_f64();
     let m = MetricsSummary::from_episodes(&metrics).context("no episodes")?;

@@ -48,6 +48,9 @@ fn config(episode_len: Option<usize>) -> Result<KitchenConfig> {
 
 /// `collect --env kitchen`.
 pub fn collect(a: CollectArgs) -> Result<()> {
+    if a.action_noise != 0.0 {
+        bail!("--action-noise is implemented for PushCube and PushT only, not for --env kitchen");
+    }
     let cfg = config(a.env.episode_len)?;
     if a.episodes == 0 {
         bail!("--episodes must be ≥ 1");

@@ -848,6 +848,7 @@ mod tests {
         rollout::collect_dataset(
             &cfg,
             PolicyKind::Expert,
+            rollout::ActionNoise::NONE,
             3,
             0,
             3,
@@ -897,6 +898,7 @@ mod tests {
         rollout::collect_dataset(
             &cfg,
             PolicyKind::Expert,
+            rollout::ActionNoise::NONE,
             3,
             1000,
             3,
@@ -1013,6 +1015,7 @@ mod tests {
         rollout::collect_dataset(
             &cfg,
             PolicyKind::Expert,
+            rollout::ActionNoise::NONE,
             4,
             0,
             4,

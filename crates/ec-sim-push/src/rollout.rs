@@ -10,6 +10,9 @@ use ec_data::env::{BatchEnv, EnvError};
 use ec_data::metrics::EpisodeMetrics;
 use ec_data::scene::{Scene, SceneRenderer};
 use ec_data::seeds::{SeedDomain, episode_seed};
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
+use rand_distr::{Distribution, StandardNormal};
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 use std::path::Path;
@@ -82,12 +85,44 @@ fn pose7(p: &crate::env::ObjectPose) -> [f32; 7] {
     [x, y, z, qx, qy, qz, qw].map(|v| v as f32)
 }
 
+/// Gaussian noise on the scripted expert's *executed* actions, the clean action recorded (DART,
+/// Laskey et al. 2017): the demonstrations then visit states off the expert's own path and show
+/// how the expert recovers from them. `sigma` is the standard deviation added to the x and y
+/// components (actions lie in [−1, 1]; the executed action is clamped there); the height
+/// component is left alone. Zero (the default) is the plain expert. Ignored for the random
+/// policy.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Serialize, Deserialize)]
+pub struct ActionNoise {
+    pub sigma: f32,
+}
+
+impl ActionNoise {
+    pub const NONE: ActionNoise = ActionNoise { sigma: 0.0 };
+
+    /// Refuses a negative or non-finite σ.
+    pub fn new(sigma: f32) -> Result<Self, EnvError> {
+        if !(sigma.is_finite() && sigma >= 0.0) {
+            return Err(EnvError::Other(format!(
+                "action noise σ must be a finite number ≥ 0, got {sigma}"
+            )));
+        }
+        Ok(Self { sigma })
+    }
+}
+
+/// The noise stream of one episode: keyed by its seed, so noisy collection stays deterministic
+/// and independent of batching.
+fn noise_rng(seed: u64) -> ChaCha8Rng {
+    ChaCha8Rng::seed_from_u64(seed ^ 0x6461_7274_6e6f_6973) // "dartnois"
+}
+
 /// Runs `seeds.len()` episodes of `policy` in batches of `batch` environments, calling `on_episode`
 /// for every finished episode in seed order. With a renderer, every observation and the goal
-/// are rendered too. Deterministic: results depend only on the seeds.
+/// are rendered too. Deterministic: results depend only on the seeds (and `noise`).
 pub fn run_episodes(
     cfg: &PushEnvConfig,
     policy: PolicyKind,
+    noise: ActionNoise,
     seeds: &[u64],
     batch: usize,
     mut renderer: Option<&mut dyn SceneRenderer>,
@@ -115,6 +150,7 @@ pub fn run_episodes(
                 PolicyKind::Random => Policy::Random(RandomPolicy::new(s)),
             })
             .collect();
+        let mut rngs: Vec<ChaCha8Rng> = chunk.iter().map(|&s| noise_rng(s)).collect();
         let mut recs: Vec<Recorded> = envs
             .envs()
             .iter()
@@ -167,13 +203,20 @@ pub fn run_episodes(
                 .par_iter()
                 .zip(policies.par_iter_mut())
                 .zip(recs.par_iter_mut())
+                .zip(rngs.par_iter_mut())
                 .zip(actions.par_chunks_mut(3))
-                .for_each(|(((e, p), r), out)| {
+                .for_each(|((((e, p), r), rng), out)| {
                     let a = match p {
                         Policy::Expert(x) => x.act(e),
                         Policy::Random(r) => r.act(),
                     };
                     out.copy_from_slice(&a);
+                    if noise.sigma > 0.0 && matches!(p, Policy::Expert(_)) {
+                        for o in &mut out[..2] {
+                            let z: f32 = StandardNormal.sample(rng);
+                            *o = (*o + noise.sigma * z).clamp(-1.0, 1.0);
+                        }
+                    }
                     r.actions.extend_from_slice(&a);
                     r.states.extend(e.entity_state());
                     r.ee_pos.extend(e.ee_pos().to_array().map(|v| v as f32));
@@ -277,6 +320,7 @@ pub enum Existing {
 pub fn collect_dataset(
     cfg: &PushEnvConfig,
     policy: PolicyKind,
+    noise: ActionNoise,
     episodes: usize,
     base_seed: u64,
     batch: usize,
@@ -289,12 +333,18 @@ pub fn collect_dataset(
     let images = renderer
         .as_deref_mut()
         .map(|r| ImageSpec { views: r.num_views(), resolution: r.resolution() as usize });
-    let extra = match renderer.as_deref_mut() {
+    let mut extra = match renderer.as_deref_mut() {
         Some(r) => serde_json::json!({
             "images": { "views": r.view_names(), "resolution": r.resolution(), "layout": "[T, V, 3, R, R] u8 RGB" }
         }),
         None => serde_json::Value::Null,
     };
+    if noise.sigma > 0.0 && policy == PolicyKind::Expert {
+        extra["action_noise"] = serde_json::json!({
+            "sigma": noise.sigma,
+            "applies_to": "executed x, y actions; the recorded actions are the expert's clean ones",
+        });
+    }
     let spec = DatasetSpec {
         env: serde_json::to_value(cfg)?,
         policy: policy.name().to_string(),
@@ -311,7 +361,7 @@ pub fn collect_dataset(
     let mut writer = writer.with_context(|| format!("creating dataset {}", out.display()))?;
     let mut metrics = Vec::with_capacity(episodes);
     let mut write_err = None;
-    run_episodes(cfg, policy, &seeds, batch, renderer, |rec| {
+    run_episodes(cfg, policy, noise, &seeds, batch, renderer, |rec| {
         metrics.push(rec.metrics);
         if let Err(e) = writer.push(rec.into_record()) {
             write_err = Some(e);
@@ -326,4 +376,56 @@ pub fn collect_dataset(
     })?;
     writer.finish()?;
     Ok(CollectSummary { episodes, metrics })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::config::Task;
+
+    fn episodes(noise: ActionNoise, batch: usize) -> Vec<Recorded> {
+        let mut cfg = PushEnvConfig::new(Task::PushCube, 2);
+        cfg.episode_len = 10;
+        let seeds = seeds_for(SeedDomain::Demos, 0, 3);
+        let mut out = Vec::new();
+        run_episodes(&cfg, PolicyKind::Expert, noise, &seeds, batch, None, |r| {
+            out.push(r);
+            Ok(())
+        })
+        .expect("episodes");
+        out
+    }
+
+    #[test]
+    fn action_noise_moves_the_states_but_records_clean_actions() {
+        let clean = episodes(ActionNoise::NONE, 3);
+        let noisy = episodes(ActionNoise::new(0.3).expect("sigma"), 3);
+        for (c, n) in clean.iter().zip(&noisy) {
+            // Same initial state, so the same (clean) first action; a noisy record would differ.
+            assert_eq!(c.states[..c.states.len() / 10], n.states[..n.states.len() / 10]);
+            assert_eq!(c.actions[..3], n.actions[..3]);
+            // The executed actions were perturbed, so the visited states are not the expert's.
+            assert_ne!(c.ee_pos[3..], n.ee_pos[3..]);
+            assert!(n.actions.iter().all(|a| (-1.0..=1.0).contains(a)));
+        }
+    }
+
+    #[test]
+    fn noisy_collection_is_deterministic_and_independent_of_batching() {
+        let noise = ActionNoise::new(0.2).expect("sigma");
+        let (a, b) = (episodes(noise, 3), episodes(noise, 2));
+        for (x, y) in a.iter().zip(&b) {
+            assert_eq!(x.actions, y.actions);
+            assert_eq!(x.states, y.states);
+        }
+    }
+
+    #[test]
+    fn action_noise_refuses_bad_sigma() {
+        for s in [-0.1, f32::NAN, f32::INFINITY] {
+            let e = ActionNoise::new(s).expect_err("bad sigma").to_string();
+            assert!(e.contains("action noise σ must be a finite number ≥ 0"), "{e}");
+        }
+        assert_eq!(ActionNoise::new(0.0).expect("zero"), ActionNoise::NONE);
+    }
 }
