@@ -12,7 +12,7 @@ use ec_data::metrics::{EpisodeMetrics, MetricsSummary};
 use ec_data::seeds::SeedDomain;
 use ec_diffusion::policy::{Policy, PolicySpec, PolicySpecParts, Sampler};
 use ec_diffusion::train::{Grow, LrDecay, TrainConfig, Trainer};
-use ec_diffusion::windows::{WindowFields, Windows};
+use ec_diffusion::windows::{WindowFields, WindowOptions, Windows};
 use ec_diffusion::{Diffusion, DiffusionConfig};
 use ec_transformer::{Denoiser, seeded_var_builder};
 use indicatif::{ProgressBar, ProgressStyle};
@@ -167,6 +167,11 @@ pub struct TrainArgs {
     /// policy.json; a resumed run must name the same source.
     #[arg(long)]
     pub init_from: Option<PathBuf>,
+    /// With --init-from: normalise with the source policy's normalisers instead of fitting them
+    /// on --data, so the network sees its inputs at the scale it was trained on (fine-tuning on
+    /// other data of the same task). A resumed run needs the flag again.
+    #[arg(long, requires = "init_from")]
+    pub keep_normalisers: bool,
 }
 
 /// `loss.png` from `log.jsonl`: the weighted loss and the first-action loss, log scale.
@@ -277,7 +282,16 @@ pub fn train(a: TrainArgs) -> Result<()> {
     }
     // The windows refuse a horizon below 2 themselves; the context names the flag.
     let horizon = a.horizon.unwrap_or(HORIZON);
-    let data = Windows::load_with_idle_tail(&ds, &fields, horizon, train_cfg.idle_tail)
+    let norms = match (&a.init_from, a.keep_normalisers) {
+        (Some(src), true) => {
+            let s = PolicySpec::load(src)
+                .with_context(|| format!("--keep-normalisers: the policy of {}", src.display()))?;
+            Some((s.entity_norm.clone(), s.action_norm.clone()))
+        }
+        _ => None,
+    };
+    let opts = WindowOptions { idle_tail: train_cfg.idle_tail, norms, ..Default::default() };
+    let data = Windows::load_with(&ds, &fields, horizon, &opts)
         .with_context(|| format!("windows of {} (--horizon {horizon})", a.data.display()))?;
     let (views, k, f) = match &dlp_source {
         None => {
@@ -343,7 +357,8 @@ pub fn train(a: TrainArgs) -> Result<()> {
             if !differ.is_empty() {
                 bail!(
                     "{} holds a run trained on {}; {} gives another {}: resume it on the data \
-                     it was trained on, or use another --out",
+                     it was trained on (with --keep-normalisers if it started with it), or use \
+                     another --out",
                     a.out.display(),
                     old.dataset,
                     a.data.display(),
@@ -835,6 +850,7 @@ mod tests {
             qk_init_std: None,
             horizon: None,
             init_from: None,
+            keep_normalisers: false,
         }
     }
 
@@ -910,6 +926,23 @@ mod tests {
         .expect("collect other");
         let e = train(train_args(&other, &a, 6)).err().map(|e| e.to_string()).unwrap_or_default();
         assert!(e.contains("trained on") && e.contains("normaliser"), "{e}");
+        // Fine-tuning on other data fits that data's normalisers, or keeps the source's.
+        let norms = |d: &std::path::Path| {
+            let s = PolicySpec::load(d).expect("spec");
+            (s.entity_norm.clone(), s.action_norm.clone())
+        };
+        let fine = |out: &str, keep, steps| TrainArgs {
+            init_from: Some(a.clone()),
+            keep_normalisers: keep,
+            ..train_args(&other, &tmp.path().join(out), steps)
+        };
+        train(fine("fit", false, 2)).expect("fine-tune, fitted normalisers");
+        train(fine("kept", true, 2)).expect("fine-tune, kept normalisers");
+        assert_ne!(norms(&tmp.path().join("fit")).0, norms(&a).0, "other data, other ranges");
+        assert_eq!(norms(&tmp.path().join("kept")), norms(&a));
+        train(fine("kept", true, 3)).expect("resumes with the flag");
+        let e = train(fine("kept", false, 4)).err().map(|e| e.to_string()).unwrap_or_default();
+        assert!(e.contains("normaliser") && e.contains("--keep-normalisers"), "{e}");
         let loss_args = |d: &std::path::Path, episodes| crate::heldout::PolicyLossArgs {
             policy: a.clone(),
             data: d.to_path_buf(),
