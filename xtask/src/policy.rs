@@ -509,6 +509,10 @@ pub struct EvalArgs {
     /// Sample with DDIM over this many steps instead of the original's DDPM.
     #[arg(long)]
     pub ddim: Option<usize>,
+    /// Plans sampled per environment and step; the executed action is the medoid of their
+    /// first actions (not in the original, which samples one: 1).
+    #[arg(long, default_value_t = 1)]
+    pub samples: usize,
     /// Print the report as JSON (no progress bar).
     #[arg(long)]
     pub json: bool,
@@ -542,6 +546,9 @@ pub struct EvalReport {
     pub episodes: usize,
     pub seed: u64,
     pub sampler: Sampler,
+    /// Plans sampled per environment and step (`--samples`; 1 in the original).
+    #[serde(default = "one")]
+    pub samples: usize,
     /// Where the evaluation environment differs from the training data's, as
     /// `path: training → evaluation` (generalisation runs differ on purpose).
     #[serde(default)]
@@ -552,6 +559,10 @@ pub struct EvalReport {
     pub out: String,
     pub gifs: Vec<String>,
     pub imagination: Option<String>,
+}
+
+fn one() -> usize {
+    1
 }
 
 /// File names in an evaluation directory.
@@ -579,6 +590,9 @@ pub fn eval_policy(a: &EvalArgs) -> Result<EvalReport> {
     let mut policy = Policy::load(&a.policy, &dev)?;
     if let Some(k) = a.ddim {
         policy.spec.sampler = Sampler::Ddim(k);
+    }
+    if a.samples == 0 {
+        bail!("--samples must be at least 1");
     }
     let cfg = a.env.config()?;
     let env_differences = match &policy.spec.env {
@@ -699,7 +713,7 @@ pub fn eval_policy(a: &EvalArgs) -> Result<EvalReport> {
                     imagined = Some((dec, goal_px[..bpv].to_vec()));
                     act
                 }
-                _ => policy.act(&states, &goals, seed)?,
+                _ => policy.act_medoid(&states, &goals, seed, a.samples)?,
             };
             if !px.is_empty() && n_gif > 0 {
                 let bpv = px.len() / if pixels.is_some() { chunk.len() } else { n_gif };
@@ -750,6 +764,7 @@ pub fn eval_policy(a: &EvalArgs) -> Result<EvalReport> {
         episodes: a.episodes,
         seed: a.seed,
         sampler: policy.spec.sampler,
+        samples: a.samples,
         env_differences,
         seconds: t0.elapsed().as_secs_f64(),
         summary,
@@ -980,6 +995,7 @@ mod tests {
             seed: 0,
             batch: 2,
             ddim: Some(2),
+            samples: 1,
             json: true,
             dlp: None,
             out: Some(tmp.path().join("eval")),
@@ -999,8 +1015,12 @@ mod tests {
         let spec = PolicySpec::load(&h3).expect("spec");
         assert_eq!((spec.net.horizon, spec.diffusion.horizon), (3, 3));
         let out = Some(tmp.path().join("eval-h3"));
-        let r = eval_policy(&EvalArgs { policy: h3.clone(), out, ..eval_args_for(1) });
-        assert_eq!(r.expect("eval at horizon 3").per_episode.len(), eval_args_for(1).episodes);
+        let r = eval_policy(&EvalArgs { policy: h3.clone(), out, samples: 3, ..eval_args_for(1) });
+        let r = r.expect("eval at horizon 3, medoid of 3 plans");
+        assert_eq!((r.per_episode.len(), r.samples), (eval_args_for(1).episodes, 3));
+        let zero = EvalArgs { policy: h3.clone(), samples: 0, ..eval_args_for(1) };
+        let e = eval_policy(&zero).err().map(|e| e.to_string()).unwrap_or_default();
+        assert!(e.contains("--samples must be at least 1"), "{e}");
         let h1 = TrainArgs { horizon: Some(1), ..train_args(&data, &tmp.path().join("h1"), 2) };
         let e = train(h1).err().map(|e| format!("{e:#}")).unwrap_or_default();
         assert!(e.contains("(--horizon 1)") && e.contains("horizon must be ≥ 2, got 1"), "{e}");
@@ -1026,6 +1046,7 @@ mod tests {
             seed: 0,
             batch: 1,
             ddim: None,
+            samples: 1,
             json: true,
             dlp: None,
             out: None,

@@ -967,6 +967,7 @@ fn run_job(st: &Stage, dir: &Path, dirs: &[PathBuf], s: &Sizes) -> Result<Value>
                 seed: *seed as u64,
                 batch: s.eval_batch,
                 ddim: s.ddim,
+                samples: 1,
                 json: false,
                 // This run's DLP stage, not the path the policy saved: the run directory may
                 // have moved since (the policy's check of the model's content hash still holds).

@@ -169,6 +169,44 @@ impl Policy {
         self.raw_first_actions(&plan)
     }
 
+    /// [`Policy::act`] by consensus (not in the original): `k` plans per environment, each from
+    /// its own noise, and the executed action is the medoid of their first actions (the one
+    /// with the least summed L1 distance, in normalised units, to the others), so a single
+    /// outlying sample does not steer the robot and the action follows the mode most samples
+    /// agree on. `k = 1` is [`Policy::act`] exactly.
+    pub fn act_medoid(
+        &self,
+        states: &[f32],
+        goals: &[f32],
+        seed: u64,
+        k: usize,
+    ) -> Result<Vec<f32>> {
+        if k <= 1 {
+            return self.act(states, goals, seed);
+        }
+        let e = self.input_dim();
+        let b = self.check_rows(states, goals)?;
+        let repeat = |x: &[f32]| -> Vec<f32> {
+            x.chunks(e).flat_map(|row| std::iter::repeat_n(row, k).flatten().copied()).collect()
+        };
+        let plan = self.sample_raw(&repeat(states), &repeat(goals), seed)?;
+        let first = self.diffusion.first_action(&plan)?.flatten_all()?.to_vec1::<f32>()?;
+        let ad = self.spec.diffusion.action_dim;
+        let mut out = Vec::with_capacity(b * ad);
+        for env in first.chunks(k * ad) {
+            let cand: Vec<&[f32]> = env.chunks(ad).collect();
+            let cost = |i: usize| -> f32 {
+                cand.iter()
+                    .map(|c| c.iter().zip(cand[i]).map(|(x, y)| (x - y).abs()).sum::<f32>())
+                    .sum()
+            };
+            let best = (0..k).min_by(|&i, &j| cost(i).total_cmp(&cost(j))).unwrap_or(0);
+            out.extend_from_slice(cand[best]);
+        }
+        self.spec.action_norm.unnormalize(&mut out);
+        Ok(out)
+    }
+
     /// [`Policy::act`] with the whole plan it executes the first action of: the raw actions
     /// `[B, A]` and the raw entity rows of every plan `[B, H, E]` (after any top-K selection),
     /// to show what the policy imagines.
@@ -181,7 +219,8 @@ impl Policy {
     }
 
     /// Normalised plans `[B, H, A + E]` for raw states and goals.
-    fn sample_raw(&self, states: &[f32], goals: &[f32], seed: u64) -> Result<Tensor> {
+    /// The number of environments in `states` and `goals`, checked to be whole rows.
+    fn check_rows(&self, states: &[f32], goals: &[f32]) -> Result<usize> {
         let e = self.input_dim();
         if states.len() != goals.len() || states.is_empty() || !states.len().is_multiple_of(e) {
             candle_core::bail!(
@@ -190,7 +229,11 @@ impl Policy {
                 goals.len()
             );
         }
-        let b = states.len() / e;
+        Ok(states.len() / e)
+    }
+
+    fn sample_raw(&self, states: &[f32], goals: &[f32], seed: u64) -> Result<Tensor> {
+        let b = self.check_rows(states, goals)?;
         let fields = &self.spec.fields;
         let (mut s, mut g) = (fields.select(states.to_vec()), fields.select(goals.to_vec()));
         let e = self.spec.diffusion.entity_dim;
@@ -328,6 +371,24 @@ mod tests {
         let (pa, ent) = p.plan(&states, &goals, 7).expect("plan");
         assert_eq!((pa, ent.len()), (a.clone(), 3 * 5 * 2), "the plan of the executed action");
         assert!(p.act(&states[..5], &goals[..5], 7).is_err());
+        // The medoid of k plans: k = 1 is `act`; otherwise, per environment, the one of the k
+        // first actions `act` samples for its row repeated k times that is closest, summed, to
+        // the others (one action value, so raw units order them as normalised ones do).
+        assert_eq!(p.act_medoid(&states, &goals, 7, 1).expect("k = 1"), a);
+        let k = 4;
+        let rep = |x: &[f32]| -> Vec<f32> {
+            x.chunks(2).flat_map(|r| std::iter::repeat_n(r, k).flatten().copied()).collect()
+        };
+        let cand = p.act(&rep(&states), &rep(&goals), 7).expect("candidates");
+        let m = p.act_medoid(&states, &goals, 7, k).expect("medoid");
+        assert_eq!(m.len(), 3);
+        for (c, &got) in cand.chunks(k).zip(&m) {
+            assert!(c.iter().any(|&y| y != c[0]), "the k plans differ: {c:?}");
+            let cost = |x: f32| c.iter().map(|y| (x - y).abs()).sum::<f32>();
+            assert!(c.contains(&got), "{got} is one of {c:?}");
+            assert!(c.iter().all(|&y| cost(got) <= cost(y) + 1e-5), "{got} is the medoid of {c:?}");
+        }
+        assert!(p.act_medoid(&states[..5], &goals[..5], 7, 3).is_err());
         // Measured on windows: the same seed gives the same numbers, and the loss does not
         // depend on the batch the windows are grouped in.
         let m = p.measure(&data, 4, 3).expect("measure");
