@@ -45,6 +45,13 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         .sum::<f32>()
         / n as f32;
     println!("mean cosine between policy and expert actions: {cos:.3}");
+    // Is the policy slower than the expert? Mean length of the planar (first two) components.
+    let planar = |x: &[f32]| -> f32 {
+        x.chunks(a).map(|v| v.iter().take(2).map(|c| c * c).sum::<f32>().sqrt()).sum::<f32>()
+            / n as f32
+    };
+    let (lp, le) = (planar(&pred), planar(&acts));
+    println!("mean planar action length: policy {lp:.4}, expert {le:.4} (ratio {:.3})", lp / le);
     for k in 0..6 {
         println!("expert {:?}  policy {:?}", &acts[k * a..(k + 1) * a], &pred[k * a..(k + 1) * a]);
     }
