@@ -9,11 +9,17 @@
 use candle_core::Device;
 use ec_data::seeds::SeedDomain;
 use ec_diffusion::policy::Policy;
+use ec_sim_push::env::ObjectPose;
 use ec_sim_push::expert::{Expert, ExpertParams};
 use ec_sim_push::{PushEnv, PushEnvConfig, Task};
 
 const MOVED: f64 = 0.002;
 const AT_GOAL: f64 = 0.04;
+
+/// Distance in the table plane (metres).
+fn xy_dist(a: &ObjectPose, b: &ObjectPose) -> f64 {
+    ((a.pos[0] - b.pos[0]).powi(2) + (a.pos[1] - b.pos[1]).powi(2)).sqrt()
+}
 
 fn main() -> Result<(), Box<dyn std::error::Error>> {
     let args: Vec<String> = std::env::args().collect();
@@ -40,10 +46,7 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
                 println!("  goal {j}: ({:+.3},{:+.3})", g.pos[0], g.pos[1]);
             }
         }
-        let dist = |env: &PushEnv, j: usize| {
-            let p = env.object_poses()[j];
-            ((p.pos[0] - goals[j].pos[0]).powi(2) + (p.pos[1] - goals[j].pos[1]).powi(2)).sqrt()
-        };
+        let dist = |env: &PushEnv, j: usize| xy_dist(&env.object_poses()[j], &goals[j]);
         let mut runs: Vec<(usize, usize)> = Vec::new();
         let mut abandon = 0;
         let mut prev = env.object_poses();
@@ -72,12 +75,7 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
             env.step(&a)?;
             let now = env.object_poses();
             let (j, d) = (0..n)
-                .map(|j| {
-                    let d = ((now[j].pos[0] - prev[j].pos[0]).powi(2)
-                        + (now[j].pos[1] - prev[j].pos[1]).powi(2))
-                    .sqrt();
-                    (j, d)
-                })
+                .map(|j| (j, xy_dist(&now[j], &prev[j])))
                 .fold((0, 0.0), |b, x| if x.1 > b.1 { x } else { b });
             prev = now;
             if d < MOVED {

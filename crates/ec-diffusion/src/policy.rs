@@ -200,8 +200,9 @@ impl Policy {
                     .map(|c| c.iter().zip(cand[i]).map(|(x, y)| (x - y).abs()).sum::<f32>())
                     .sum()
             };
-            let best = (0..k).min_by(|&i, &j| cost(i).total_cmp(&cost(j))).unwrap_or(0);
-            out.extend_from_slice(cand[best]);
+            // Each candidate's cost once; the first of equal minima wins, as with `min_by`.
+            let best = (0..k).map(|i| (cost(i), i)).min_by(|x, y| x.0.total_cmp(&y.0));
+            out.extend_from_slice(cand[best.map_or(0, |(_, i)| i)]);
         }
         self.spec.action_norm.unnormalize(&mut out);
         Ok(out)
@@ -218,7 +219,6 @@ impl Policy {
         Ok((self.raw_first_actions(&plan)?, ent))
     }
 
-    /// Normalised plans `[B, H, A + E]` for raw states and goals.
     /// The number of environments in `states` and `goals`, checked to be whole rows.
     fn check_rows(&self, states: &[f32], goals: &[f32]) -> Result<usize> {
         let e = self.input_dim();
@@ -232,6 +232,7 @@ impl Policy {
         Ok(states.len() / e)
     }
 
+    /// Normalised plans `[B, H, A + E]` for raw states and goals.
     fn sample_raw(&self, states: &[f32], goals: &[f32], seed: u64) -> Result<Tensor> {
         let b = self.check_rows(states, goals)?;
         let fields = &self.spec.fields;
