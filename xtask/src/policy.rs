@@ -711,7 +711,12 @@ pub fn eval_policy(a: &EvalArgs) -> Result<EvalReport> {
                     let bg = p.backgrounds(&px[..bpv])?;
                     let dec = p.decode_states(&plan[..h * e], m, &bg)?;
                     imagined = Some((dec, goal_px[..bpv].to_vec()));
-                    act
+                    // The strip shows one plan; the executed action honours --samples too.
+                    if a.samples > 1 {
+                        policy.act_medoid(&states, &goals, seed, a.samples)?
+                    } else {
+                        act
+                    }
                 }
                 _ => policy.act_medoid(&states, &goals, seed, a.samples)?,
             };
