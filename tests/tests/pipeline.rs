@@ -12,7 +12,7 @@ fn collect(dir: &std::path::Path, task: Task, n: usize, episodes: usize) -> Vec<
     rollout::collect_dataset(
         &cfg,
         PolicyKind::Expert,
-        rollout::ActionNoise::NONE,
+        rollout::ExpertSetup::PLAIN,
         episodes,
         3,
         4,
@@ -27,7 +27,7 @@ fn collect(dir: &std::path::Path, task: Task, n: usize, episodes: usize) -> Vec<
     rollout::run_episodes(
         &cfg,
         PolicyKind::Expert,
-        rollout::ActionNoise::NONE,
+        rollout::ExpertSetup::PLAIN,
         &seeds,
         2,
         None,
@@ -115,7 +115,7 @@ fn collect_with_images_stores_every_view_of_every_step_and_the_goal() {
     rollout::collect_dataset(
         &cfg,
         PolicyKind::Random,
-        rollout::ActionNoise::NONE,
+        rollout::ExpertSetup::PLAIN,
         3,
         1,
         2,

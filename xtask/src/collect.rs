@@ -4,7 +4,8 @@ use anyhow::{Context, Result, bail};
 use clap::{Args, ValueEnum};
 use ec_data::metrics::MetricsSummary;
 use ec_data::seeds::SeedDomain;
-use ec_sim_push::rollout::{self, ActionNoise, Existing, PolicyKind};
+use ec_sim_push::expert::ObjectOrder;
+use ec_sim_push::rollout::{self, ActionNoise, Existing, ExpertSetup, PolicyKind};
 use ec_sim_push::{PushEnvConfig, Task};
 use indicatif::{ProgressBar, ProgressStyle};
 use std::path::PathBuf;
@@ -88,6 +89,11 @@ pub struct CollectArgs {
     /// demonstrations show recoveries from states off the expert's own path. 0 = none.
     #[arg(long, default_value_t = 0.0)]
     pub action_noise: f32,
+    /// PushCube expert only: how the next cube is chosen, `random` (an order drawn per
+    /// episode) or `nearest` (the cube whose staging point is nearest to the end effector, a
+    /// function of the state).
+    #[arg(long, value_enum, default_value = "random")]
+    pub expert_order: OrderName,
     /// Also render the two camera views (front, side) of every observation and of the goal at
     /// this square resolution (128 in the paper, 64 for CPU presets).
     #[arg(long)]
@@ -104,6 +110,36 @@ pub struct CollectArgs {
     /// Replace a dataset (or the leftovers of an unfinished collection) already at --out.
     #[arg(long)]
     pub overwrite: bool,
+}
+
+/// `--expert-order` values.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub enum OrderName {
+    Random,
+    Nearest,
+}
+
+impl OrderName {
+    fn order(self) -> ObjectOrder {
+        match self {
+            OrderName::Random => ObjectOrder::Random,
+            OrderName::Nearest => ObjectOrder::Nearest,
+        }
+    }
+}
+
+/// The expert setup of `--expert-order`, refused where it has no effect (the random policy,
+/// PushT: the T-block expert keeps its random order).
+fn expert_order(o: OrderName, policy: PolicyKind, task: ec_sim_push::Task) -> Result<ObjectOrder> {
+    if o != OrderName::Random {
+        if policy != PolicyKind::Expert {
+            bail!("--expert-order applies to the expert; it cannot be used with --policy random");
+        }
+        if task != ec_sim_push::Task::PushCube {
+            bail!("--expert-order nearest is implemented for push-cube only, got {}", task.name());
+        }
+    }
+    Ok(o.order())
 }
 
 /// A progress bar over `len` episodes labelled `what` (collection and expert evaluation).
@@ -140,6 +176,7 @@ pub fn collect(a: CollectArgs) -> Result<()> {
         PolicyName::Random => PolicyKind::Random,
     };
     let noise = ActionNoise::new(a.action_noise).context("--action-noise")?;
+    let expert = ExpertSetup { noise, order: expert_order(a.expert_order, policy, cfg.task)? };
     if noise.sigma > 0.0 && policy != PolicyKind::Expert {
         bail!(
             "--action-noise applies to the expert's actions; it cannot be used with --policy random"
@@ -154,7 +191,7 @@ pub fn collect(a: CollectArgs) -> Result<()> {
     let summary = rollout::collect_dataset(
         &cfg,
         policy,
-        noise,
+        expert,
         a.episodes,
         a.seed,
         a.batch,
@@ -191,6 +228,9 @@ pub struct ExpertEvalArgs {
     /// Environments stepped in parallel.
     #[arg(long, default_value_t = 16)]
     pub batch: usize,
+    /// How the PushCube expert chooses the next cube (as `collect --expert-order`).
+    #[arg(long, value_enum, default_value = "random")]
+    pub expert_order: OrderName,
     /// Print the summary as JSON instead of a table.
     #[arg(long)]
     pub json: bool,
@@ -204,6 +244,10 @@ pub fn expert_eval(a: ExpertEvalArgs) -> Result<()> {
     if a.episodes == 0 {
         bail!("--episodes must be ≥ 1");
     }
+    let expert = ExpertSetup {
+        order: expert_order(a.expert_order, PolicyKind::Expert, cfg.task)?,
+        ..ExpertSetup::PLAIN
+    };
     let seeds = rollout::seeds_for(SeedDomain::Eval, a.seed, a.episodes);
     let pb = bar(a.episodes, &format!("expert-eval {}×{}", cfg.task.name(), cfg.num_objects));
     if a.json {
@@ -211,19 +255,11 @@ pub fn expert_eval(a: ExpertEvalArgs) -> Result<()> {
     }
     let mut metrics = Vec::with_capacity(a.episodes);
     let t0 = Instant::now();
-    rollout::run_episodes(
-        &cfg,
-        PolicyKind::Expert,
-        ActionNoise::NONE,
-        &seeds,
-        a.batch,
-        None,
-        |r| {
-            metrics.push(r.metrics);
-            pb.set_position(metrics.len() as u64);
-            Ok(())
-        },
-    )?;
+    rollout::run_episodes(&cfg, PolicyKind::Expert, expert, &seeds, a.batch, None, |r| {
+        metrics.push(r.metrics);
+        pb.set_position(metrics.len() as u64);
+        Ok(())
+    })?;
     pb.finish_and_clear();
     let secs = t0.elapsed().as_secs_f64();
     let m = MetricsSummary::from_episodes(&metrics).context("no episodes")?;
@@ -245,4 +281,22 @@ pub fn expert_eval(a: ExpertEvalArgs) -> Result<()> {
         print!("{}", m.to_table());
     }
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use ec_sim_push::Task;
+
+    #[test]
+    fn expert_order_is_refused_where_it_has_no_effect() {
+        let ok = expert_order(OrderName::Nearest, PolicyKind::Expert, Task::PushCube);
+        assert_eq!(ok.expect("push-cube expert"), ObjectOrder::Nearest);
+        let e = expert_order(OrderName::Nearest, PolicyKind::Random, Task::PushCube);
+        assert!(e.expect_err("random policy").to_string().contains("--policy random"));
+        let e = expert_order(OrderName::Nearest, PolicyKind::Expert, Task::PushT);
+        assert!(e.expect_err("push-t").to_string().contains("push-cube only"));
+        let plain = expert_order(OrderName::Random, PolicyKind::Random, Task::PushT);
+        assert_eq!(plain.expect("the default applies everywhere"), ObjectOrder::Random);
+    }
 }

@@ -51,6 +51,9 @@ pub fn collect(a: CollectArgs) -> Result<()> {
     if a.action_noise != 0.0 {
         bail!("--action-noise is implemented for PushCube and PushT only, not for --env kitchen");
     }
+    if a.expert_order != crate::collect::OrderName::Random {
+        bail!("--expert-order is implemented for PushCube only, not for --env kitchen");
+    }
     let cfg = config(a.env.episode_len)?;
     if a.episodes == 0 {
         bail!("--episodes must be ≥ 1");
@@ -85,6 +88,9 @@ pub fn collect(a: CollectArgs) -> Result<()> {
 
 /// `expert-eval --env kitchen`: goals reached (tasks completed out of 4) per episode.
 pub fn expert_eval(a: ExpertEvalArgs) -> Result<()> {
+    if a.expert_order != crate::collect::OrderName::Random {
+        bail!("--expert-order is implemented for PushCube only, not for --env kitchen");
+    }
     let cfg = config(a.env.episode_len)?;
     if a.episodes == 0 {
         bail!("--episodes must be ≥ 1");

@@ -884,7 +884,7 @@ mod tests {
         rollout::collect_dataset(
             &cfg,
             PolicyKind::Expert,
-            rollout::ActionNoise::NONE,
+            rollout::ExpertSetup::PLAIN,
             3,
             0,
             3,
@@ -934,7 +934,7 @@ mod tests {
         rollout::collect_dataset(
             &cfg,
             PolicyKind::Expert,
-            rollout::ActionNoise::NONE,
+            rollout::ExpertSetup::PLAIN,
             3,
             1000,
             3,
@@ -1074,7 +1074,7 @@ mod tests {
         rollout::collect_dataset(
             &cfg,
             PolicyKind::Expert,
-            rollout::ActionNoise::NONE,
+            rollout::ExpertSetup::PLAIN,
             4,
             0,
             4,

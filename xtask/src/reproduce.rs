@@ -15,7 +15,7 @@ use anyhow::{Context, Result, bail};
 use clap::{Args, ValueEnum};
 use ec_data::atomic::write_atomic;
 use ec_data::metrics::{MeanStd, MetricsSummary};
-use ec_sim_push::rollout::{self, ActionNoise, Existing, PolicyKind};
+use ec_sim_push::rollout::{self, Existing, ExpertSetup, PolicyKind};
 use ec_sim_push::{PushEnvConfig, Task};
 use indicatif::{ProgressBar, ProgressStyle};
 use serde::{Deserialize, Serialize};
@@ -845,7 +845,7 @@ fn run_job(st: &Stage, dir: &Path, dirs: &[PathBuf], s: &Sizes) -> Result<Value>
         let sum = rollout::collect_dataset(
             cfg,
             kind,
-            ActionNoise::NONE,
+            ExpertSetup::PLAIN,
             eps,
             0,
             16,

@@ -23,6 +23,7 @@ use glam::DVec2;
 use rand::SeedableRng;
 use rand::seq::SliceRandom;
 use rand_chacha::ChaCha8Rng;
+use serde::{Deserialize, Serialize};
 
 /// Tunable parameters of the experts (metres and radians).
 #[derive(Debug, Clone)]
@@ -45,6 +46,22 @@ pub struct ExpertParams {
     pub lateral_tol: f64,
     /// Target height of the end effector (inside the 1.045–1.060 band).
     pub height: f64,
+    /// How the next object is chosen (PushCube).
+    pub order: ObjectOrder,
+}
+
+/// How a PushCube expert chooses the next cube once its current one is done.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum ObjectOrder {
+    /// The next in an order drawn at random per episode (a hidden variable: two episodes
+    /// through the same state may go for different cubes).
+    #[default]
+    Random,
+    /// The cube whose staging point is nearest to the end effector, among those whose way to
+    /// their goal is clear: a function of the state, as the original's TD3 agent's choice is
+    /// (not in the original's data collection, which used that agent).
+    Nearest,
 }
 
 impl Default for ExpertParams {
@@ -59,6 +76,7 @@ impl Default for ExpertParams {
             staging: 0.035,
             lateral_tol: 0.015,
             height: 1.0525,
+            order: ObjectOrder::Random,
         }
     }
 }
@@ -211,6 +229,9 @@ pub struct Expert {
     /// a planner that moves nothing for long is in a livelock (e.g. wedged between objects).
     last_poses: Vec<ObjectPose>,
     idle_steps: usize,
+    /// [`ObjectOrder::Nearest`]: the cube given up in a livelock, passed over until some cube
+    /// is done.
+    deferred: Option<usize>,
     /// Finger footprint half extents in world xy (axis-aligned, the orientation is held).
     pusher_half: DVec2,
 }
@@ -239,6 +260,7 @@ impl Expert {
             recentering: false,
             last_poses: env.object_poses(),
             idle_steps: 0,
+            deferred: None,
             pusher_half: DVec2::new(f[0], f[1]),
         }
     }
@@ -292,6 +314,7 @@ impl Expert {
             // back of the order) and try the next one.
             self.order.retain(|&j| j != c);
             self.order.push(c);
+            self.deferred = Some(c);
             self.current = None;
             self.t_contact = None;
             self.recentering = false;
@@ -303,6 +326,9 @@ impl Expert {
         };
         for (j, &e) in err.iter().enumerate() {
             if e < done_tol {
+                if !self.done[j] {
+                    self.deferred = None;
+                }
                 self.done[j] = true;
             } else if e > redo_tol {
                 self.done[j] = false;
@@ -316,15 +342,18 @@ impl Expert {
             self.recentering = false;
         }
         if self.current.is_none() && task == Task::PushCube {
-            // The first object in the episode's order whose way to its goal is clear; if none
-            // is, the first one (it will be pushed around the blocker).
             let pending: Vec<usize> =
                 self.order.iter().copied().filter(|&j| !self.done[j]).collect();
-            self.current = pending
-                .iter()
-                .copied()
-                .find(|&j| self.cube_blocker(env, &poses, j).is_none())
-                .or(pending.first().copied());
+            self.current = match self.params.order {
+                // The first object in the episode's order whose way to its goal is clear; if
+                // none is, the first one (it will be pushed around the blocker).
+                ObjectOrder::Random => pending
+                    .iter()
+                    .copied()
+                    .find(|&j| self.cube_blocker(env, &poses, j).is_none())
+                    .or(pending.first().copied()),
+                ObjectOrder::Nearest => self.nearest_cube(env, &poses, &pending),
+            };
         } else if self.current.is_none() {
             self.current = self.order.iter().copied().find(|&j| !self.done[j]);
         }
@@ -414,6 +443,33 @@ impl Expert {
         let s = 0.125;
         let a = [(t.x - ee.x) / s, (t.y - ee.y) / s, (self.params.height - ee.z) / s];
         a.map(|v| v.clamp(-1.0, 1.0) as f32)
+    }
+
+    /// [`ObjectOrder::Nearest`]: among `pending`, the cube whose staging point is nearest to
+    /// the end effector, preferring cubes with a clear way to their goal and passing over the
+    /// deferred one while another is pending; ties go to the lower index.
+    fn nearest_cube(
+        &self,
+        env: &PushEnv,
+        poses: &[ObjectPose],
+        pending: &[usize],
+    ) -> Option<usize> {
+        let ee = env.ee_pos();
+        let ee = DVec2::new(ee.x, ee.y);
+        let mut cands: Vec<usize> = pending.to_vec();
+        cands.sort_unstable();
+        if cands.len() > 1 {
+            cands.retain(|&j| Some(j) != self.deferred);
+        }
+        let dist = |j: usize| {
+            let c = self.cube_contact(&poses[j], &env.goal_pose(j));
+            (c.at - c.dir * self.params.staging - ee).length()
+        };
+        let nearest = |js: &mut dyn Iterator<Item = usize>| {
+            js.map(|j| (dist(j), j)).min_by(|a, b| a.0.total_cmp(&b.0)).map(|(_, j)| j)
+        };
+        nearest(&mut cands.iter().copied().filter(|&j| self.cube_blocker(env, poses, j).is_none()))
+            .or_else(|| nearest(&mut cands.iter().copied()))
     }
 
     /// The nearest other object lying in the corridor that cube `j` sweeps on its way to its goal.
@@ -680,6 +736,61 @@ mod tests {
             env.step(&a).expect("step");
         }
         (env.metrics(), order)
+    }
+
+    #[test]
+    fn nearest_order_is_a_function_of_the_state() {
+        let cfg = crate::PushEnvConfig::new(Task::PushCube, 3);
+        let nearest = ExpertParams { order: ObjectOrder::Nearest, ..ExpertParams::default() };
+        let mut random_differs = false;
+        for seed in 0..6 {
+            let mut env = PushEnv::new(cfg.clone()).expect("env");
+            env.reset(seed).expect("reset");
+            // The same state, experts whose order draws differ (the seed argument).
+            let first = |params: &ExpertParams, order_seed: u64| {
+                let mut ex = Expert::new(&env, order_seed, params.clone());
+                ex.act(&env);
+                ex.current().expect("a cube to push")
+            };
+            let picks: Vec<usize> = (0..4).map(|k| first(&nearest, 100 + k)).collect();
+            assert!(picks.iter().all(|&p| p == picks[0]), "seed {seed}: {picks:?}");
+            let ee = env.ee_pos();
+            let ex = Expert::new(&env, 0, nearest.clone());
+            let poses = env.object_poses();
+            let staging_dist = |j: usize| {
+                let c = ex.cube_contact(&poses[j], &env.goal_pose(j));
+                (c.at - c.dir * ex.params.staging - DVec2::new(ee.x, ee.y)).length()
+            };
+            let clear: Vec<usize> =
+                (0..3).filter(|&j| ex.cube_blocker(&env, &poses, j).is_none()).collect();
+            if let Some(&best) =
+                clear.iter().min_by(|&&a, &&b| staging_dist(a).total_cmp(&staging_dist(b)))
+            {
+                assert_eq!(picks[0], best, "seed {seed}");
+            }
+            let randoms: Vec<usize> =
+                (0..4).map(|k| first(&ExpertParams::default(), 100 + k)).collect();
+            random_differs |= randoms.iter().any(|&p| p != randoms[0]);
+        }
+        assert!(random_differs, "the random order should pick different first cubes");
+    }
+
+    #[test]
+    fn nearest_order_expert_solves_three_cube_episodes() {
+        let cfg = crate::PushEnvConfig::new(Task::PushCube, 3);
+        let params = ExpertParams { order: ObjectOrder::Nearest, ..ExpertParams::default() };
+        let mut solved = 0;
+        for seed in 0..4 {
+            let mut env = PushEnv::new(cfg.clone()).expect("env");
+            env.reset(seed).expect("reset");
+            let mut ex = Expert::new(&env, seed, params.clone());
+            for _ in 0..cfg.episode_len {
+                let a = ex.act(&env);
+                env.step(&a).expect("step");
+            }
+            solved += usize::from(env.metrics().success);
+        }
+        assert!(solved >= 3, "solved {solved} of 4");
     }
 
     #[test]

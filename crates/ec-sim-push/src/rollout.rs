@@ -2,7 +2,7 @@
 
 use crate::batch::PushBatch;
 use crate::config::PushEnvConfig;
-use crate::expert::{Expert, ExpertParams};
+use crate::expert::{Expert, ExpertParams, ObjectOrder};
 use crate::random::RandomPolicy;
 use anyhow::Context;
 use ec_data::dataset::{DatasetSpec, DatasetWriter, EpisodeRecord, FieldData, FieldSpec};
@@ -110,6 +110,20 @@ impl ActionNoise {
     }
 }
 
+/// How the scripted expert is run for collection: the noise on its executed actions and how it
+/// orders the objects. Both are ignored for the random policy.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Serialize, Deserialize)]
+pub struct ExpertSetup {
+    pub noise: ActionNoise,
+    pub order: ObjectOrder,
+}
+
+impl ExpertSetup {
+    /// The plain expert: no noise, a random object order per episode.
+    pub const PLAIN: ExpertSetup =
+        ExpertSetup { noise: ActionNoise::NONE, order: ObjectOrder::Random };
+}
+
 /// The noise stream of one episode: keyed by its seed, so noisy collection stays deterministic
 /// and independent of batching.
 fn noise_rng(seed: u64) -> ChaCha8Rng {
@@ -118,11 +132,11 @@ fn noise_rng(seed: u64) -> ChaCha8Rng {
 
 /// Runs `seeds.len()` episodes of `policy` in batches of `batch` environments, calling `on_episode`
 /// for every finished episode in seed order. With a renderer, every observation and the goal
-/// are rendered too. Deterministic: results depend only on the seeds (and `noise`).
+/// are rendered too. Deterministic: results depend only on the seeds (and `expert`).
 pub fn run_episodes(
     cfg: &PushEnvConfig,
     policy: PolicyKind,
-    noise: ActionNoise,
+    expert: ExpertSetup,
     seeds: &[u64],
     batch: usize,
     mut renderer: Option<&mut dyn SceneRenderer>,
@@ -146,7 +160,11 @@ pub fn run_episodes(
             .iter()
             .zip(chunk)
             .map(|(e, &s)| match policy {
-                PolicyKind::Expert => Policy::Expert(Expert::new(e, s, ExpertParams::default())),
+                PolicyKind::Expert => Policy::Expert(Expert::new(
+                    e,
+                    s,
+                    ExpertParams { order: expert.order, ..ExpertParams::default() },
+                )),
                 PolicyKind::Random => Policy::Random(RandomPolicy::new(s)),
             })
             .collect();
@@ -211,10 +229,10 @@ pub fn run_episodes(
                         Policy::Random(r) => r.act(),
                     };
                     out.copy_from_slice(&a);
-                    if noise.sigma > 0.0 && matches!(p, Policy::Expert(_)) {
+                    if expert.noise.sigma > 0.0 && matches!(p, Policy::Expert(_)) {
                         for o in &mut out[..2] {
                             let z: f32 = StandardNormal.sample(rng);
-                            *o = (*o + noise.sigma * z).clamp(-1.0, 1.0);
+                            *o = (*o + expert.noise.sigma * z).clamp(-1.0, 1.0);
                         }
                     }
                     r.actions.extend_from_slice(&a);
@@ -320,7 +338,7 @@ pub enum Existing {
 pub fn collect_dataset(
     cfg: &PushEnvConfig,
     policy: PolicyKind,
-    noise: ActionNoise,
+    expert: ExpertSetup,
     episodes: usize,
     base_seed: u64,
     batch: usize,
@@ -339,11 +357,14 @@ pub fn collect_dataset(
         }),
         None => serde_json::Value::Null,
     };
-    if noise.sigma > 0.0 && policy == PolicyKind::Expert {
+    if expert.noise.sigma > 0.0 && policy == PolicyKind::Expert {
         extra["action_noise"] = serde_json::json!({
-            "sigma": noise.sigma,
+            "sigma": expert.noise.sigma,
             "applies_to": "executed x, y actions; the recorded actions are the expert's clean ones",
         });
+    }
+    if expert.order != ObjectOrder::Random && policy == PolicyKind::Expert {
+        extra["expert_order"] = serde_json::to_value(expert.order)?;
     }
     let spec = DatasetSpec {
         env: serde_json::to_value(cfg)?,
@@ -361,7 +382,7 @@ pub fn collect_dataset(
     let mut writer = writer.with_context(|| format!("creating dataset {}", out.display()))?;
     let mut metrics = Vec::with_capacity(episodes);
     let mut write_err = None;
-    run_episodes(cfg, policy, noise, &seeds, batch, renderer, |rec| {
+    run_episodes(cfg, policy, expert, &seeds, batch, renderer, |rec| {
         metrics.push(rec.metrics);
         if let Err(e) = writer.push(rec.into_record()) {
             write_err = Some(e);
@@ -388,7 +409,8 @@ mod tests {
         cfg.episode_len = 10;
         let seeds = seeds_for(SeedDomain::Demos, 0, 3);
         let mut out = Vec::new();
-        run_episodes(&cfg, PolicyKind::Expert, noise, &seeds, batch, None, |r| {
+        let expert = ExpertSetup { noise, ..ExpertSetup::PLAIN };
+        run_episodes(&cfg, PolicyKind::Expert, expert, &seeds, batch, None, |r| {
             out.push(r);
             Ok(())
         })
