@@ -1,16 +1,18 @@
 //! Diagnostic: which cube does a policy push, step by step? Rolls out a ground-truth policy (or
-//! the scripted expert, `expert` in place of the policy directory) on evaluation episodes of
+//! the scripted expert, `expert` or `expert-nearest` (`ObjectOrder::Nearest`) in place of the
+//! policy directory) on evaluation episodes of
 //! PushCube and prints, per episode, the run-length sequence of pushed cubes (the cube that
 //! moved most in a step, if it moved more than 2 mm), how often the pushing switched away from
 //! a cube that was not yet at its goal ("abandonments"), and the final distances.
 //!
-//! `cargo run -p ec-diffusion --example failure_trace -- POLICY_DIR|expert OBJECTS [EPISODES]`
+//! `cargo run -p ec-diffusion --example failure_trace -- POLICY_DIR|expert|expert-nearest OBJECTS
+//! [EPISODES]`
 
 use candle_core::Device;
 use ec_data::seeds::SeedDomain;
 use ec_diffusion::policy::Policy;
 use ec_sim_push::env::ObjectPose;
-use ec_sim_push::expert::{Expert, ExpertParams};
+use ec_sim_push::expert::{Expert, ExpertParams, ObjectOrder};
 use ec_sim_push::{PushEnv, PushEnvConfig, Task};
 
 const MOVED: f64 = 0.002;
@@ -24,12 +26,17 @@ fn xy_dist(a: &ObjectPose, b: &ObjectPose) -> f64 {
 fn main() -> Result<(), Box<dyn std::error::Error>> {
     let args: Vec<String> = std::env::args().collect();
     let (Some(pdir), Some(n)) = (args.get(1), args.get(2)) else {
-        return Err("usage: failure_trace POLICY_DIR|expert OBJECTS [EPISODES]".into());
+        return Err(
+            "usage: failure_trace POLICY_DIR|expert|expert-nearest OBJECTS [EPISODES]".into()
+        );
     };
     let n: usize = n.parse()?;
     let eps: usize = args.get(3).map(|s| s.parse()).transpose()?.unwrap_or(96);
-    let policy =
-        if pdir == "expert" { None } else { Some(Policy::load(pdir.as_ref(), &Device::Cpu)?) };
+    let order = if pdir == "expert-nearest" { ObjectOrder::Nearest } else { ObjectOrder::Random };
+    let policy = match pdir.as_str() {
+        "expert" | "expert-nearest" => None,
+        _ => Some(Policy::load(pdir.as_ref(), &Device::Cpu)?),
+    };
     let seeds = ec_sim_push::rollout::seeds_for(SeedDomain::Eval, 0, eps);
     // `TRACE_EP=k` also prints every step of episode k.
     let trace: Option<usize> = std::env::var("TRACE_EP").ok().and_then(|v| v.parse().ok());
@@ -38,7 +45,7 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     for (k, &seed) in seeds.iter().enumerate() {
         let mut env = PushEnv::new(PushEnvConfig::new(Task::PushCube, n))?;
         env.reset(seed)?;
-        let mut expert = Expert::new(&env, seed, ExpertParams::default());
+        let mut expert = Expert::new(&env, seed, ExpertParams { order, ..ExpertParams::default() });
         let goal = env.goal_entity_state();
         let goals: Vec<_> = (0..n).map(|j| env.goal_pose(j)).collect();
         if trace == Some(k) {
