@@ -4,8 +4,9 @@
 //! (push-envs-spec §11); these experts replace it. They read the ground-truth state and push
 //! the objects one by one, **in a random order drawn per episode**, so the demonstrations are
 //! multi-modal like the paper's. Each step:
-//! 1. pick the current object (the first in the episode's order that is not at its goal;
-//!    objects knocked away later are revisited);
+//! 1. pick the current object (the first in the episode's order that is not at its goal, or,
+//!    with [`ObjectOrder::Nearest`], the cube nearest to the end effector; objects knocked away
+//!    later are revisited);
 //! 2. choose a contact: behind the cube on the line to its goal, or, for a T-block, one of
 //!    three contacts that turn it the right way (stem side, bar back, bar front), preferring the
 //!    one whose push moves the block towards the table centre;
