@@ -90,8 +90,9 @@ pub struct CollectArgs {
     #[arg(long, default_value_t = 0.0)]
     pub action_noise: f32,
     /// PushCube expert only: how the next cube is chosen, `random` (an order drawn per
-    /// episode) or `nearest` (the cube whose staging point is nearest to the end effector, a
-    /// function of the state).
+    /// episode), `nearest` (the cube whose staging point is nearest to the end effector, a
+    /// function of the state, kept until it is done) or `nearest-fresh` (the same, chosen
+    /// afresh at every step that does not push the current cube).
     #[arg(long, value_enum, default_value = "random")]
     pub expert_order: OrderName,
     /// Also render the two camera views (front, side) of every observation and of the goal at
@@ -117,6 +118,7 @@ pub struct CollectArgs {
 pub enum OrderName {
     Random,
     Nearest,
+    NearestFresh,
 }
 
 impl OrderName {
@@ -124,6 +126,7 @@ impl OrderName {
         match self {
             OrderName::Random => ObjectOrder::Random,
             OrderName::Nearest => ObjectOrder::Nearest,
+            OrderName::NearestFresh => ObjectOrder::NearestFresh,
         }
     }
 }
@@ -136,7 +139,7 @@ fn expert_order(o: OrderName, policy: PolicyKind, task: ec_sim_push::Task) -> Re
             bail!("--expert-order applies to the expert; it cannot be used with --policy random");
         }
         if task != ec_sim_push::Task::PushCube {
-            bail!("--expert-order nearest is implemented for push-cube only, got {}", task.name());
+            bail!("--expert-order is implemented for push-cube only, got {}", task.name());
         }
     }
     Ok(o.order())

@@ -61,8 +61,12 @@ pub enum ObjectOrder {
     Random,
     /// The cube whose staging point is nearest to the end effector, among those whose way to
     /// their goal is clear: a function of the state, as the original's TD3 agent's choice is
-    /// (not in the original's data collection, which used that agent).
+    /// (not in the original's data collection, which used that agent). The chosen cube is kept
+    /// until it is done.
     Nearest,
+    /// As `Nearest`, but chosen afresh at every step unless the fingers are at the current
+    /// cube's contact (pushing it), so that the choice does not depend on an earlier state.
+    NearestFresh,
 }
 
 impl Default for ExpertParams {
@@ -342,6 +346,15 @@ impl Expert {
             self.t_contact = None;
             self.recentering = false;
         }
+        if self.params.order == ObjectOrder::NearestFresh
+            && task == Task::PushCube
+            && let Some(c) = self.current
+        {
+            let ee = env.ee_pos();
+            if !self.at_contact(DVec2::new(ee.x, ee.y), self.cube_push_contact(env, &poses, c)) {
+                self.current = None;
+            }
+        }
         if self.current.is_none() && task == Task::PushCube {
             let pending: Vec<usize> =
                 self.order.iter().copied().filter(|&j| !self.done[j]).collect();
@@ -353,7 +366,9 @@ impl Expert {
                     .copied()
                     .find(|&j| self.cube_blocker(env, &poses, j).is_none())
                     .or(pending.first().copied()),
-                ObjectOrder::Nearest => self.nearest_cube(env, &poses, &pending),
+                ObjectOrder::Nearest | ObjectOrder::NearestFresh => {
+                    self.nearest_cube(env, &poses, &pending)
+                }
             };
         } else if self.current.is_none() {
             self.current = self.order.iter().copied().find(|&j| !self.done[j]);
@@ -366,25 +381,7 @@ impl Expert {
         let goal = env.goal_pose(j);
         let obstacles: Vec<Rect> = poses.iter().flat_map(|p| object_rects(task, p)).collect();
         let contacts = match task {
-            Task::PushCube => {
-                // Around a blocking object: push to a point beside it first.
-                let via = self.cube_blocker(env, &poses, j).map(|k| {
-                    let p = xy(&poses[j]);
-                    let dir = (xy(&goal) - p).normalize_or_zero();
-                    let o = xy(&poses[k]);
-                    // Pass the blocker on the side the straight line already passes it.
-                    let side = if (o - p).dot(dir.perp()) > 0.0 { -1.0 } else { 1.0 };
-                    let v = o + dir.perp() * side * 0.065;
-                    let lo = DVec2::new(-0.2, -0.25);
-                    v.clamp(lo, -lo)
-                });
-                let mut target = goal;
-                if let Some(v) = via {
-                    target.pos[0] = v.x;
-                    target.pos[1] = v.y;
-                }
-                vec![self.cube_contact(&poses[j], &target)]
-            }
+            Task::PushCube => vec![self.cube_push_contact(env, &poses, j)],
             Task::PushT => {
                 let com = t_com(&poses[j]);
                 let out = (com.x.abs() / 0.13).max(com.y.abs() / 0.17);
@@ -416,16 +413,9 @@ impl Expert {
                 (err[j] * 0.06).clamp(0.008, self.params.max_push)
             }
         };
-        // At the contact: behind it along the push direction, laterally aligned.
         let rel = ee - c.at;
         let along = rel.dot(c.dir);
-        let lateral = rel.perp_dot(c.dir).abs();
-        // The footprint is the fingers' bounding box over their whole height; at object height
-        // the tilted fingers reach less far, so the true contact lies up to ~1.5 cm further in.
-        let target = if along > -self.params.staging - 0.01
-            && along < 0.03
-            && lateral < self.params.lateral_tol
-        {
+        let target = if self.at_contact(ee, c) {
             // Push from where the fingers are (the contact estimate is conservative), while
             // steering back onto the line through the contact.
             let lateral_offset = rel - c.dir * along;
@@ -444,6 +434,40 @@ impl Expert {
         let s = 0.125;
         let a = [(t.x - ee.x) / s, (t.y - ee.y) / s, (self.params.height - ee.z) / s];
         a.map(|v| v.clamp(-1.0, 1.0) as f32)
+    }
+
+    /// The contact from which cube `j` is pushed now: behind it on the line to its goal, or,
+    /// when another object blocks that corridor, on the line to a point beside the blocker.
+    fn cube_push_contact(&self, env: &PushEnv, poses: &[ObjectPose], j: usize) -> Contact {
+        let goal = env.goal_pose(j);
+        // Around a blocking object: push to a point beside it first.
+        let via = self.cube_blocker(env, poses, j).map(|k| {
+            let p = xy(&poses[j]);
+            let dir = (xy(&goal) - p).normalize_or_zero();
+            let o = xy(&poses[k]);
+            // Pass the blocker on the side the straight line already passes it.
+            let side = if (o - p).dot(dir.perp()) > 0.0 { -1.0 } else { 1.0 };
+            let v = o + dir.perp() * side * 0.065;
+            let lo = DVec2::new(-0.2, -0.25);
+            v.clamp(lo, -lo)
+        });
+        let mut target = goal;
+        if let Some(v) = via {
+            target.pos[0] = v.x;
+            target.pos[1] = v.y;
+        }
+        self.cube_contact(&poses[j], &target)
+    }
+
+    /// Whether fingers centred at `ee` are at contact `c`: behind it along the push direction,
+    /// laterally aligned. The footprint is the fingers' bounding box over their whole height; at
+    /// object height the tilted fingers reach less far, so the true contact lies up to ~1.5 cm
+    /// further in.
+    fn at_contact(&self, ee: DVec2, c: Contact) -> bool {
+        let rel = ee - c.at;
+        let along = rel.dot(c.dir);
+        let lateral = rel.perp_dot(c.dir).abs();
+        along > -self.params.staging - 0.01 && along < 0.03 && lateral < self.params.lateral_tol
     }
 
     /// [`ObjectOrder::Nearest`]: among `pending`, the cube whose staging point is nearest to
@@ -792,6 +816,56 @@ mod tests {
             solved += usize::from(env.metrics().success);
         }
         assert!(solved >= 3, "solved {solved} of 4");
+    }
+
+    /// Runs `seeds` 3-cube episodes of an expert with `order` and counts, over the steps that
+    /// start away from the current cube's contact (and with no cube deferred), those whose
+    /// choice differs from that of a fresh expert given the same state and done flags; also
+    /// the steps at a contact that keep their cube, and the episodes solved.
+    fn choices_against_fresh_experts(order: ObjectOrder, seeds: u64) -> [usize; 4] {
+        let cfg = crate::PushEnvConfig::new(Task::PushCube, 3);
+        let params = ExpertParams { order, ..ExpertParams::default() };
+        let [mut differ, mut travel, mut kept, mut solved] = [0; 4];
+        for seed in 0..seeds {
+            let mut env = PushEnv::new(cfg.clone()).expect("env");
+            env.reset(seed).expect("reset");
+            let mut ex = Expert::new(&env, seed, params.clone());
+            for _ in 0..cfg.episode_len {
+                let before = ex.current();
+                let a = ex.act(&env);
+                if let Some(c) = before {
+                    let ee = env.ee_pos();
+                    let contact = ex.cube_push_contact(&env, &env.object_poses(), c);
+                    if ex.at_contact(DVec2::new(ee.x, ee.y), contact) {
+                        kept += usize::from(ex.current() == Some(c));
+                    } else if ex.deferred.is_none() {
+                        let mut new = Expert::new(&env, seed + 99, params.clone());
+                        new.done.clone_from(&ex.done);
+                        new.act(&env);
+                        travel += 1;
+                        differ += usize::from(ex.current() != new.current());
+                    }
+                }
+                env.step(&a).expect("step");
+            }
+            solved += usize::from(env.metrics().success);
+        }
+        [differ, travel, kept, solved]
+    }
+
+    #[test]
+    fn fresh_nearest_order_keeps_a_cube_only_while_pushing_it() {
+        let [differ, travel, kept, solved] =
+            choices_against_fresh_experts(ObjectOrder::NearestFresh, 24);
+        assert!(travel > 100 && kept > 100, "travel {travel}, kept {kept}");
+        assert_eq!(differ, 0, "{differ} of {travel} travelling steps chose another cube");
+        assert!(solved >= 22, "solved {solved} of 24");
+        // The plain nearest order keeps its cube on the way, so some of its choices differ.
+        let [differ, travel, ..] = choices_against_fresh_experts(ObjectOrder::Nearest, 24);
+        eprintln!(
+            "kept nearest order: {differ} of {travel} travelling steps differ from a fresh choice"
+        );
+        assert!(differ > 0, "0 of {travel} travelling steps differ for the kept choice");
     }
 
     #[test]
