@@ -133,12 +133,12 @@ impl OrderName {
 
 /// The expert setup of `--expert-order`, refused where it has no effect (the random policy,
 /// PushT: the T-block expert keeps its random order).
-fn expert_order(o: OrderName, policy: PolicyKind, task: ec_sim_push::Task) -> Result<ObjectOrder> {
+fn expert_order(o: OrderName, policy: PolicyKind, task: Task) -> Result<ObjectOrder> {
     if o != OrderName::Random {
         if policy != PolicyKind::Expert {
             bail!("--expert-order applies to the expert; it cannot be used with --policy random");
         }
-        if task != ec_sim_push::Task::PushCube {
+        if task != Task::PushCube {
             bail!("--expert-order is implemented for push-cube only, got {}", task.name());
         }
     }
@@ -289,7 +289,6 @@ pub fn expert_eval(a: ExpertEvalArgs) -> Result<()> {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use ec_sim_push::Task;
 
     #[test]
     fn expert_order_is_refused_where_it_has_no_effect() {

@@ -51,9 +51,7 @@ pub fn collect(a: CollectArgs) -> Result<()> {
     if a.action_noise != 0.0 {
         bail!("--action-noise is implemented for PushCube and PushT only, not for --env kitchen");
     }
-    if a.expert_order != crate::collect::OrderName::Random {
-        bail!("--expert-order is implemented for PushCube only, not for --env kitchen");
-    }
+    refuse_expert_order(a.expert_order)?;
     let cfg = config(a.env.episode_len)?;
     if a.episodes == 0 {
         bail!("--episodes must be ≥ 1");
@@ -86,11 +84,17 @@ pub fn collect(a: CollectArgs) -> Result<()> {
     Ok(())
 }
 
-/// `expert-eval --env kitchen`: goals reached (tasks completed out of 4) per episode.
-pub fn expert_eval(a: ExpertEvalArgs) -> Result<()> {
-    if a.expert_order != crate::collect::OrderName::Random {
+/// The kitchen expert has its own task order: `--expert-order` other than `random` is refused.
+fn refuse_expert_order(o: crate::collect::OrderName) -> Result<()> {
+    if o != crate::collect::OrderName::Random {
         bail!("--expert-order is implemented for PushCube only, not for --env kitchen");
     }
+    Ok(())
+}
+
+/// `expert-eval --env kitchen`: goals reached (tasks completed out of 4) per episode.
+pub fn expert_eval(a: ExpertEvalArgs) -> Result<()> {
+    refuse_expert_order(a.expert_order)?;
     let cfg = config(a.env.episode_len)?;
     if a.episodes == 0 {
         bail!("--episodes must be ≥ 1");

@@ -5,8 +5,8 @@
 //! the objects one by one, **in a random order drawn per episode**, so the demonstrations are
 //! multi-modal like the paper's. Each step:
 //! 1. pick the current object (the first in the episode's order that is not at its goal, or,
-//!    with [`ObjectOrder::Nearest`], the cube nearest to the end effector; objects knocked away
-//!    later are revisited);
+//!    with [`ObjectOrder::Nearest`] or [`ObjectOrder::NearestFresh`], the cube nearest to the
+//!    end effector; objects knocked away later are revisited);
 //! 2. choose a contact: behind the cube on the line to its goal, or, for a T-block, one of
 //!    three contacts that turn it the right way (stem side, bar back, bar front), preferring the
 //!    one whose push moves the block towards the table centre;
@@ -234,7 +234,7 @@ pub struct Expert {
     /// a planner that moves nothing for long is in a livelock (e.g. wedged between objects).
     last_poses: Vec<ObjectPose>,
     idle_steps: usize,
-    /// [`ObjectOrder::Nearest`]: the cube given up in a livelock, passed over until some cube
+    /// [`ObjectOrder::Nearest`] and [`ObjectOrder::NearestFresh`]: the cube given up in a livelock, passed over until some cube
     /// is done.
     deferred: Option<usize>,
     /// Finger footprint half extents in world xy (axis-aligned, the orientation is held).
@@ -346,14 +346,14 @@ impl Expert {
             self.t_contact = None;
             self.recentering = false;
         }
+        let ee3 = env.ee_pos();
+        let ee = DVec2::new(ee3.x, ee3.y);
         if self.params.order == ObjectOrder::NearestFresh
             && task == Task::PushCube
             && let Some(c) = self.current
+            && !self.at_contact(ee, self.cube_push_contact(env, &poses, c))
         {
-            let ee = env.ee_pos();
-            if !self.at_contact(DVec2::new(ee.x, ee.y), self.cube_push_contact(env, &poses, c)) {
-                self.current = None;
-            }
+            self.current = None;
         }
         if self.current.is_none() && task == Task::PushCube {
             let pending: Vec<usize> =
@@ -367,14 +367,12 @@ impl Expert {
                     .find(|&j| self.cube_blocker(env, &poses, j).is_none())
                     .or(pending.first().copied()),
                 ObjectOrder::Nearest | ObjectOrder::NearestFresh => {
-                    self.nearest_cube(env, &poses, &pending)
+                    self.nearest_cube(env, &poses, &pending, ee)
                 }
             };
         } else if self.current.is_none() {
             self.current = self.order.iter().copied().find(|&j| !self.done[j]);
         }
-        let ee3 = env.ee_pos();
-        let ee = DVec2::new(ee3.x, ee3.y);
         let Some(j) = self.current else {
             return self.action_towards(ee3, ee);
         };
@@ -421,8 +419,7 @@ impl Expert {
             let lateral_offset = rel - c.dir * along;
             ee + c.dir * push_len - lateral_offset
         } else {
-            let staging = c.at - c.dir * self.params.staging;
-            self.next_waypoint(ee, staging, &obstacles)
+            self.next_waypoint(ee, self.staging_point(c), &obstacles)
         };
         self.action_towards(ee3, target)
     }
@@ -470,17 +467,21 @@ impl Expert {
         along > -self.params.staging - 0.01 && along < 0.03 && lateral < self.params.lateral_tol
     }
 
-    /// [`ObjectOrder::Nearest`]: among `pending`, the cube whose staging point is nearest to
-    /// the end effector, preferring cubes with a clear way to their goal and passing over the
+    /// Where the fingers wait before a push from contact `c`: `staging` behind it.
+    fn staging_point(&self, c: Contact) -> DVec2 {
+        c.at - c.dir * self.params.staging
+    }
+
+    /// [`ObjectOrder::Nearest`] and [`ObjectOrder::NearestFresh`]: among `pending`, the cube whose staging point is nearest to
+    /// the end effector `ee`, preferring cubes with a clear way to their goal and passing over the
     /// deferred one while another is pending; ties go to the lower index.
     fn nearest_cube(
         &self,
         env: &PushEnv,
         poses: &[ObjectPose],
         pending: &[usize],
+        ee: DVec2,
     ) -> Option<usize> {
-        let ee = env.ee_pos();
-        let ee = DVec2::new(ee.x, ee.y);
         let mut cands: Vec<usize> = pending.to_vec();
         cands.sort_unstable();
         if cands.len() > 1 {
@@ -488,7 +489,7 @@ impl Expert {
         }
         let dist = |j: usize| {
             let c = self.cube_contact(&poses[j], &env.goal_pose(j));
-            (c.at - c.dir * self.params.staging - ee).length()
+            (self.staging_point(c) - ee).length()
         };
         let nearest = |js: &mut dyn Iterator<Item = usize>| {
             js.map(|j| (dist(j), j)).min_by(|a, b| a.0.total_cmp(&b.0)).map(|(_, j)| j)
@@ -579,7 +580,7 @@ impl Expert {
         let com = t_com(t);
         let infl = self.inflation() - 0.004;
         let cost = |i: usize, c: &Contact| -> f64 {
-            let staging = c.at - c.dir * self.params.staging;
+            let staging = self.staging_point(*c);
             let reachable = staging.clamp(lo, hi).distance(staging) < 1e-9;
             // Is the staging point clear of the *other* parts of the scene?
             let blocked = obs.iter().any(|r| r.dist_point(staging) < infl);
@@ -784,7 +785,7 @@ mod tests {
             let poses = env.object_poses();
             let staging_dist = |j: usize| {
                 let c = ex.cube_contact(&poses[j], &env.goal_pose(j));
-                (c.at - c.dir * ex.params.staging - DVec2::new(ee.x, ee.y)).length()
+                (ex.staging_point(c) - DVec2::new(ee.x, ee.y)).length()
             };
             let clear: Vec<usize> =
                 (0..3).filter(|&j| ex.cube_blocker(&env, &poses, j).is_none()).collect();
