@@ -46,7 +46,7 @@
 //! refused with a clear error; unknown extra keys in `dataset.json` are ignored (use `extra` for
 //! free-form additions).
 
-use std::collections::{HashMap, HashSet};
+use std::collections::{BTreeMap, HashMap, HashSet};
 use std::fmt;
 use std::fs;
 use std::io::{self, Write};
@@ -874,6 +874,15 @@ fn write_zeros(w: &mut impl Write, mut n: usize) -> io::Result<()> {
     Ok(())
 }
 
+/// A shard's safetensors header: `__metadata__` first, then the tensors in file order.
+#[derive(Serialize)]
+struct ShardHeader {
+    #[serde(rename = "__metadata__")]
+    info: BTreeMap<&'static str, String>,
+    #[serde(flatten)]
+    tensors: HeaderMetadata,
+}
+
 /// Writes one shard file atomically and returns its metadata.
 ///
 /// The safetensors header is built with the safetensors crate's own `Metadata` (so it is exactly
@@ -910,16 +919,19 @@ fn write_shard(
         offset += len;
     }
     let data_len = offset;
-    let shard_info = HashMap::from([
-        ("format".to_string(), FORMAT_NAME.to_string()),
-        ("version".to_string(), FORMAT_VERSION.to_string()),
-        ("group".to_string(), group.to_string()),
-        ("first_episode".to_string(), first_episode.to_string()),
-        ("num_episodes".to_string(), n.to_string()),
+    // The shard's self-description goes in a sorted map of its own: the crate's `Metadata` keeps
+    // it in a `HashMap`, whose order differs from process to process, and the same seed must
+    // give the same bytes (and so the same checksums in `dataset.json`).
+    let info = BTreeMap::from([
+        ("format", FORMAT_NAME.to_string()),
+        ("version", FORMAT_VERSION.to_string()),
+        ("group", group.to_string()),
+        ("first_episode", first_episode.to_string()),
+        ("num_episodes", n.to_string()),
     ]);
-    let header = HeaderMetadata::new(Some(shard_info), infos)
+    let tensors = HeaderMetadata::new(None, infos)
         .map_err(|error| DatasetError::Safetensors { path: path.clone(), error })?;
-    let mut header = serde_json::to_string(&header)
+    let mut header = serde_json::to_string(&ShardHeader { info, tensors })
         .map_err(|e| DatasetError::invalid(&path, format!("cannot serialize shard header: {e}")))?
         .into_bytes();
     header.resize(header.len().next_multiple_of(HEADER_LEN_BYTES), b' ');
@@ -1936,6 +1948,28 @@ mod tests {
         assert_eq!((t.dtype(), t.shape()), (Dtype::F32, &[3, 2, 2][..]));
         let t = st.tensor("tag").expect("tag");
         assert_eq!((t.dtype(), t.shape(), t.data()), (Dtype::U8, &[3][..], &[13, 14, 15][..]));
+    }
+
+    #[test]
+    fn the_same_episodes_give_the_same_bytes() {
+        // Each write builds its shard headers afresh (a `HashMap` would come out in a new order
+        // each time), so three writes compare every shard header across processes' worth of
+        // orders.
+        let tmp = tempfile::tempdir().expect("tempdir");
+        let dirs: Vec<PathBuf> = (0..3).map(|i| tmp.path().join(format!("ds{i}"))).collect();
+        for dir in &dirs {
+            write_dataset(dir);
+        }
+        for name in file_names(&dirs[0]) {
+            let first = fs::read(dirs[0].join(&name)).expect("read");
+            for dir in &dirs[1..] {
+                assert!(fs::read(dir.join(&name)).expect("read") == first, "{name} differs");
+            }
+        }
+        let bytes = fs::read(dirs[0].join("core-00001.safetensors")).expect("read");
+        let (_, header) = SafeTensors::read_metadata(&bytes).expect("header");
+        let info = header.metadata().as_ref().expect("__metadata__");
+        assert_eq!((info["group"].as_str(), info["first_episode"].as_str()), ("core", "3"));
     }
 
     #[test]
