@@ -1,12 +1,12 @@
 //! Diagnostic: which cube does a policy push, step by step? Rolls out a ground-truth policy (or
-//! the scripted expert, `expert` or `expert-nearest` (`ObjectOrder::Nearest`) in place of the
-//! policy directory) on evaluation episodes of PushCube and prints, per episode, the run-length
+//! the scripted expert, `expert`, `expert-nearest` or `expert-nearest-fresh` (the
+//! `ObjectOrder` of that name) in place of the policy directory) on evaluation episodes of PushCube and prints, per episode, the run-length
 //! sequence of pushed cubes (the cube that moved most in a step, if it moved more than 2 mm),
 //! how often the pushing switched away from a cube that was not yet at its goal
 //! ("abandonments"), and the final distances.
 //!
-//! `cargo run -p ec-diffusion --example failure_trace -- POLICY_DIR|expert|expert-nearest OBJECTS
-//! [EPISODES]`
+//! `cargo run -p ec-diffusion --example failure_trace -- POLICY_DIR|expert|expert-nearest|
+//! expert-nearest-fresh OBJECTS [EPISODES]`
 
 use candle_core::Device;
 use ec_data::seeds::SeedDomain;
@@ -27,14 +27,20 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     let args: Vec<String> = std::env::args().collect();
     let (Some(pdir), Some(n)) = (args.get(1), args.get(2)) else {
         return Err(
-            "usage: failure_trace POLICY_DIR|expert|expert-nearest OBJECTS [EPISODES]".into()
+            "usage: failure_trace POLICY_DIR|expert|expert-nearest|expert-nearest-fresh OBJECTS \
+             [EPISODES]"
+                .into(),
         );
     };
     let n: usize = n.parse()?;
     let eps: usize = args.get(3).map(|s| s.parse()).transpose()?.unwrap_or(96);
-    let order = if pdir == "expert-nearest" { ObjectOrder::Nearest } else { ObjectOrder::Random };
+    let order = match pdir.as_str() {
+        "expert-nearest" => ObjectOrder::Nearest,
+        "expert-nearest-fresh" => ObjectOrder::NearestFresh,
+        _ => ObjectOrder::Random,
+    };
     let policy = match pdir.as_str() {
-        "expert" | "expert-nearest" => None,
+        "expert" | "expert-nearest" | "expert-nearest-fresh" => None,
         _ => Some(Policy::load(pdir.as_ref(), &Device::Cpu)?),
     };
     let seeds = ec_sim_push::rollout::seeds_for(SeedDomain::Eval, 0, eps);
