@@ -1952,9 +1952,8 @@ mod tests {
 
     #[test]
     fn the_same_episodes_give_the_same_bytes() {
-        // Each write builds its shard headers afresh (a `HashMap` would come out in a new order
-        // each time), so three writes compare every shard header across processes' worth of
-        // orders.
+        // Every write builds its shard headers afresh, and a `HashMap` built afresh iterates in
+        // an order of its own, so an unordered header would differ between the three writes.
         let tmp = tempfile::tempdir().expect("tempdir");
         let dirs: Vec<PathBuf> = (0..3).map(|i| tmp.path().join(format!("ds{i}"))).collect();
         for dir in &dirs {

@@ -1,9 +1,9 @@
 //! Diagnostic: which cube does a policy push, step by step? Rolls out a ground-truth policy (or
 //! the scripted expert, `expert`, `expert-nearest` or `expert-nearest-fresh` (the
-//! `ObjectOrder` of that name) in place of the policy directory) on evaluation episodes of PushCube and prints, per episode, the run-length
-//! sequence of pushed cubes (the cube that moved most in a step, if it moved more than 2 mm),
-//! how often the pushing switched away from a cube that was not yet at its goal
-//! ("abandonments"), and the final distances.
+//! `ObjectOrder` of that name) in place of the policy directory) on evaluation episodes of
+//! PushCube and prints, per episode, the run-length sequence of pushed cubes (the cube that
+//! moved most in a step, if it moved more than 2 mm), how often the pushing switched away from
+//! a cube that was not yet at its goal ("abandonments"), and the final distances.
 //!
 //! `cargo run -p ec-diffusion --example failure_trace -- POLICY_DIR|expert|expert-nearest|
 //! expert-nearest-fresh OBJECTS [EPISODES]`
