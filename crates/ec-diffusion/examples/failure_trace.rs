@@ -34,14 +34,11 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     };
     let n: usize = n.parse()?;
     let eps: usize = args.get(3).map(|s| s.parse()).transpose()?.unwrap_or(96);
-    let order = match pdir.as_str() {
-        "expert-nearest" => ObjectOrder::Nearest,
-        "expert-nearest-fresh" => ObjectOrder::NearestFresh,
-        _ => ObjectOrder::Random,
-    };
-    let policy = match pdir.as_str() {
-        "expert" | "expert-nearest" | "expert-nearest-fresh" => None,
-        _ => Some(Policy::load(pdir.as_ref(), &Device::Cpu)?),
+    let (order, policy) = match pdir.as_str() {
+        "expert" => (ObjectOrder::Random, None),
+        "expert-nearest" => (ObjectOrder::Nearest, None),
+        "expert-nearest-fresh" => (ObjectOrder::NearestFresh, None),
+        _ => (ObjectOrder::Random, Some(Policy::load(pdir.as_ref(), &Device::Cpu)?)),
     };
     let seeds = ec_sim_push::rollout::seeds_for(SeedDomain::Eval, 0, eps);
     // `TRACE_EP=k` also prints every step of episode k.

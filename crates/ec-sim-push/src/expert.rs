@@ -234,8 +234,8 @@ pub struct Expert {
     /// a planner that moves nothing for long is in a livelock (e.g. wedged between objects).
     last_poses: Vec<ObjectPose>,
     idle_steps: usize,
-    /// [`ObjectOrder::Nearest`] and [`ObjectOrder::NearestFresh`]: the cube given up in a livelock, passed over until some cube
-    /// is done.
+    /// [`ObjectOrder::Nearest`] and [`ObjectOrder::NearestFresh`]: the cube given up in a
+    /// livelock, passed over until some cube is done.
     deferred: Option<usize>,
     /// Finger footprint half extents in world xy (axis-aligned, the orientation is held).
     pusher_half: DVec2,
@@ -348,12 +348,19 @@ impl Expert {
         }
         let ee3 = env.ee_pos();
         let ee = DVec2::new(ee3.x, ee3.y);
+        // `NearestFresh` keeps its cube only while pushing it. The contact that tells is the
+        // one the push below starts from, so it is kept for it.
+        let mut kept_contact = None;
         if self.params.order == ObjectOrder::NearestFresh
             && task == Task::PushCube
             && let Some(c) = self.current
-            && !self.at_contact(ee, self.cube_push_contact(env, &poses, c))
         {
-            self.current = None;
+            let contact = self.cube_push_contact(env, &poses, c);
+            if self.at_contact(ee, contact) {
+                kept_contact = Some(contact);
+            } else {
+                self.current = None;
+            }
         }
         if self.current.is_none() && task == Task::PushCube {
             let pending: Vec<usize> =
@@ -379,7 +386,9 @@ impl Expert {
         let goal = env.goal_pose(j);
         let obstacles: Vec<Rect> = poses.iter().flat_map(|p| object_rects(task, p)).collect();
         let contacts = match task {
-            Task::PushCube => vec![self.cube_push_contact(env, &poses, j)],
+            Task::PushCube => {
+                vec![kept_contact.unwrap_or_else(|| self.cube_push_contact(env, &poses, j))]
+            }
             Task::PushT => {
                 let com = t_com(&poses[j]);
                 let out = (com.x.abs() / 0.13).max(com.y.abs() / 0.17);
@@ -472,9 +481,10 @@ impl Expert {
         c.at - c.dir * self.params.staging
     }
 
-    /// [`ObjectOrder::Nearest`] and [`ObjectOrder::NearestFresh`]: among `pending`, the cube whose staging point is nearest to
-    /// the end effector `ee`, preferring cubes with a clear way to their goal and passing over the
-    /// deferred one while another is pending; ties go to the lower index.
+    /// [`ObjectOrder::Nearest`] and [`ObjectOrder::NearestFresh`]: among `pending`, the cube
+    /// whose staging point is nearest to the end effector `ee`, preferring cubes with a clear
+    /// way to their goal and passing over the deferred one while another is pending; ties go to
+    /// the lower index.
     fn nearest_cube(
         &self,
         env: &PushEnv,
